@@ -1,0 +1,252 @@
+//! Runs a [`Solver`] from its initial state to the scene's end, landing
+//! exactly on every frame time, checking the method's guards after every
+//! step, and handing each frame to a [`FrameSink`].
+//!
+//! The driver is where every job's loop lives: the command line (`run`) and
+//! the server's workers both call [`run`], so frames, guards, cancellation
+//! and progress behave the same everywhere.
+use std::io;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use super::{Diagnostics, Failure, Frame, Solver};
+
+/// Where frames go (an MCAP log, a test's vector).
+pub trait FrameSink {
+    /// Writes one frame with its diagnostics; called at every frame time.
+    fn write_frame(&mut self, frame: &Frame, diagnostics: &Diagnostics) -> io::Result<()>;
+}
+
+impl FrameSink for Vec<(Frame, Diagnostics)> {
+    fn write_frame(&mut self, frame: &Frame, diagnostics: &Diagnostics) -> io::Result<()> {
+        self.push((frame.clone(), diagnostics.clone()));
+        Ok(())
+    }
+}
+
+/// What to run.
+#[derive(Debug, Clone)]
+pub struct Plan {
+    /// Frame times, ascending, starting at 0 and ending at the end time.
+    pub frame_times: Vec<f64>,
+    /// A fixed step; `None` uses the solver's stable step.
+    pub dt: Option<f64>,
+    /// Fields of every frame.
+    pub fields: Vec<String>,
+}
+
+impl Plan {
+    /// The end time.
+    pub fn end(&self) -> f64 {
+        self.frame_times.last().copied().unwrap_or(0.0)
+    }
+}
+
+/// Where a run stands, reported after every step and frame.
+#[derive(Debug, Clone, Copy)]
+pub struct Progress {
+    /// Simulated time reached.
+    pub t: f64,
+    /// End time.
+    pub end: f64,
+    /// Steps taken.
+    pub steps: u64,
+    /// Frames written.
+    pub frames: u64,
+    /// True right after a frame was written.
+    pub frame_written: bool,
+}
+
+impl Progress {
+    /// Fraction done, 0..1.
+    pub fn fraction(&self) -> f64 {
+        if self.end > 0.0 {
+            (self.t / self.end).clamp(0.0, 1.0)
+        } else {
+            1.0
+        }
+    }
+}
+
+/// How a run ended.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Outcome {
+    /// Reached the end time.
+    Completed,
+    /// Stopped on request; the frames written so far are complete.
+    Cancelled,
+    /// A guard fired; the last frame written shows the failing state.
+    Failed {
+        /// The check that fired.
+        failure: Failure,
+        /// Step at which it fired.
+        step: u64,
+        /// Simulated time at which it fired.
+        t: f64,
+    },
+}
+
+/// Summary of a run.
+#[derive(Debug, Clone)]
+pub struct Report {
+    /// How it ended.
+    pub outcome: Outcome,
+    /// Steps taken.
+    pub steps: u64,
+    /// Frames written.
+    pub frames: u64,
+    /// Simulated time reached.
+    pub t: f64,
+    /// Wall-clock seconds.
+    pub wall_s: f64,
+}
+
+/// Runs `solver` through `plan`, writing frames to `sink`. Stops early when
+/// `cancel` is set or a guard fires; an error is returned only when the
+/// sink fails.
+pub fn run(
+    solver: &mut dyn Solver,
+    plan: &Plan,
+    sink: &mut dyn FrameSink,
+    cancel: &AtomicBool,
+    progress: &mut dyn FnMut(&Progress),
+) -> io::Result<Report> {
+    let started = Instant::now();
+    let end = plan.end();
+    let mut steps = 0u64;
+    let mut frames = 0u64;
+    let mut last_dt = 0.0;
+    let mut write = |solver: &dyn Solver, steps: u64, dt: f64, extra: Option<&Failure>| {
+        let mut d = Diagnostics::default();
+        d.num("t", solver.time())
+            .count("step", steps)
+            .num("dt", dt)
+            .count("n_particles", solver.n_particles() as u64)
+            .num("wall_s", started.elapsed().as_secs_f64());
+        d.0.extend(solver.diagnostics().0);
+        if let Some(f) = extra {
+            d.text("failure", f.to_string());
+        }
+        sink.write_frame(&solver.snapshot(&plan.fields), &d)
+    };
+    let report = |outcome, steps, frames, t| Report {
+        outcome,
+        steps,
+        frames,
+        t,
+        wall_s: started.elapsed().as_secs_f64(),
+    };
+
+    if let Err(failure) = solver.check() {
+        write(solver, 0, 0.0, Some(&failure))?;
+        let t = solver.time();
+        return Ok(report(
+            Outcome::Failed {
+                failure,
+                step: 0,
+                t,
+            },
+            0,
+            1,
+            t,
+        ));
+    }
+    write(solver, 0, 0.0, None)?;
+    frames += 1;
+    progress(&Progress {
+        t: 0.0,
+        end,
+        steps,
+        frames,
+        frame_written: true,
+    });
+
+    for &target in plan.frame_times.iter().skip(1) {
+        // Frame times are reached to round-off, not bit for bit.
+        let tol = 1e-12 * target.abs().max(f64::MIN_POSITIVE);
+        while target - solver.time() > tol {
+            if cancel.load(Ordering::Relaxed) {
+                return Ok(report(Outcome::Cancelled, steps, frames, solver.time()));
+            }
+            let t = solver.time();
+            let mut dt = plan.dt.unwrap_or_else(|| solver.stable_dt());
+            if !(dt.is_finite() && dt > 0.0) {
+                let failure = Failure {
+                    check: "time_step",
+                    detail: format!("the stable time step is {dt} at t = {t}"),
+                };
+                write(solver, steps, last_dt, Some(&failure))?;
+                frames += 1;
+                return Ok(report(
+                    Outcome::Failed {
+                        failure,
+                        step: steps,
+                        t,
+                    },
+                    steps,
+                    frames,
+                    t,
+                ));
+            }
+            // Land exactly on the frame time; avoid a sliver step right before it.
+            let remaining = target - t;
+            if dt >= remaining * (1.0 - 1e-9) {
+                dt = remaining;
+            } else if dt > 0.5 * remaining {
+                dt = 0.5 * remaining;
+            }
+            solver.step(dt);
+            steps += 1;
+            last_dt = dt;
+            if let Err(failure) = solver.check() {
+                write(solver, steps, dt, Some(&failure))?;
+                frames += 1;
+                let t = solver.time();
+                return Ok(report(
+                    Outcome::Failed {
+                        failure,
+                        step: steps,
+                        t,
+                    },
+                    steps,
+                    frames,
+                    t,
+                ));
+            }
+            progress(&Progress {
+                t: solver.time(),
+                end,
+                steps,
+                frames,
+                frame_written: false,
+            });
+            // Guard against a step too small to make progress in floating point.
+            if solver.time() <= t {
+                let failure = Failure {
+                    check: "time_step",
+                    detail: format!("step dt = {dt:e} made no progress at t = {t}"),
+                };
+                return Ok(report(
+                    Outcome::Failed {
+                        failure,
+                        step: steps,
+                        t,
+                    },
+                    steps,
+                    frames,
+                    t,
+                ));
+            }
+        }
+        write(solver, steps, last_dt, None)?;
+        frames += 1;
+        progress(&Progress {
+            t: solver.time(),
+            end,
+            steps,
+            frames,
+            frame_written: true,
+        });
+    }
+    Ok(report(Outcome::Completed, steps, frames, solver.time()))
+}
