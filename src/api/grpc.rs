@@ -70,7 +70,7 @@ pub fn job_to_proto(j: &JobRecord) -> v1::Job {
 pub fn status(e: JobError) -> Status {
     match e {
         JobError::Scene(e) => Status::invalid_argument(e.to_string()),
-        JobError::NotFound(id) => Status::not_found(format!("no job {id}")),
+        JobError::NotFound(_) | JobError::NoResult(_) => Status::not_found(e.to_string()),
         JobError::NotReady(m) => Status::failed_precondition(m),
         JobError::Store(e) => Status::internal(e.to_string()),
         JobError::Io(e) => Status::internal(format!("result file: {e}")),

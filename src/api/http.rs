@@ -84,7 +84,7 @@ impl From<JobError> for HttpError {
     fn from(e: JobError) -> Self {
         let code = match &e {
             JobError::Scene(_) => StatusCode::BAD_REQUEST,
-            JobError::NotFound(_) => StatusCode::NOT_FOUND,
+            JobError::NotFound(_) | JobError::NoResult(_) => StatusCode::NOT_FOUND,
             JobError::NotReady(_) => StatusCode::CONFLICT,
             JobError::Store(_) | JobError::Io(_) => StatusCode::INTERNAL_SERVER_ERROR,
         };

@@ -128,19 +128,18 @@ impl<const D: usize> LowStorageRk<D> {
         F: FnMut(f64, &[Vec<f64>; D], &mut [Vec<f64>; D]),
     {
         let n = state[0].len();
-        for d in 0..D {
-            debug_assert_eq!(state[d].len(), n);
-            self.q[d].resize(n, 0.0);
-            self.f[d].resize(n, 0.0);
+        for ((x, q), f) in state.iter().zip(&mut self.q).zip(&mut self.f) {
+            debug_assert_eq!(x.len(), n);
+            q.resize(n, 0.0);
+            f.resize(n, 0.0);
         }
         for stage in self.integrator.stages() {
             rhs(t + stage.c * dt, state, &mut self.f);
-            for d in 0..D {
-                let (a, b) = (stage.a, stage.b);
-                state[d]
-                    .par_iter_mut()
-                    .zip(self.q[d].par_iter_mut())
-                    .zip(self.f[d].par_iter())
+            let (a, b) = (stage.a, stage.b);
+            for ((x, q), f) in state.iter_mut().zip(&mut self.q).zip(&self.f) {
+                x.par_iter_mut()
+                    .zip(q.par_iter_mut())
+                    .zip(f.par_iter())
                     .for_each(|((x, q), f)| {
                         *q = a * *q + dt * f;
                         *x += b * *q;

@@ -40,6 +40,9 @@ pub enum JobError {
     /// No job has this id.
     #[error("no job with id {0:?}")]
     NotFound(String),
+    /// The job exists but has no result file.
+    #[error("job {0} has no result: it never started")]
+    NoResult(String),
     /// The job is in a state that does not allow the request.
     #[error("{0}")]
     NotReady(String),

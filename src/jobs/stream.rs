@@ -127,12 +127,9 @@ async fn follow(jobs: &Jobs, id: &str, tx: &Tx) -> Result<(), JobError> {
         }
         let job = jobs.get(id)?;
         match job.state {
-            s if s.is_terminal() => {
+            state if state.is_terminal() => {
                 if !path.exists() {
-                    return Err(JobError::NotFound(format!(
-                        "{id} (no frames: it was {} before it started)",
-                        s.as_str()
-                    )));
+                    return Err(JobError::NoResult(id.to_string()));
                 }
                 let mut offset = 0;
                 return send_range(&path, &mut offset, None, tx).await;

@@ -96,7 +96,7 @@ def plot(frame: Frame, field: str, out: Path, title: str, show: bool = False) ->
     ax.set_aspect("equal")
     ax.set_xlabel("x")
     ax.set_ylabel("y")
-    ax.set_title(f"{title}  t = {frame.t:g}  ({len(frame)} particles)")
+    ax.set_title(f"{title}\nt = {frame.t:g}, {len(frame)} particles", fontsize=10)
     fig.tight_layout()
     fig.savefig(out, format="png")
     if show:

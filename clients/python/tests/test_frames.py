@@ -65,15 +65,42 @@ def test_f32_precision_gives_float32_fields(client: Client, tmp_path: Path) -> N
         assert all(values.dtype == np.float32 for values in frame.fields.values())
 
 
+@pytest.fixture(scope="module")
+def two_second_frames(client: Client) -> list[Frame]:
+    """The frames of a 2-unit single vortex run with the default compression."""
+    job = client.wait(client.submit(vortex_scene(2.0, name="compression reference")).id, timeout=JOB_TIMEOUT_S)
+    return read_frames(client.download_bytes(job.id))
+
+
+@pytest.mark.parametrize("compression", ["none", "lz4", "zstd"])
+def test_every_chunk_compression_reads_the_same(
+    client: Client, two_second_frames: list[Frame], compression: str
+) -> None:
+    scene = vortex_scene(2.0, name=f"compression {compression}").replace(
+        'precision = "f64"', f'precision = "f64"\ncompression = "{compression}"'
+    )
+    job = client.wait(client.submit(scene).id, timeout=JOB_TIMEOUT_S)
+    data = client.download_bytes(job.id)
+    frames = read_frames(data)
+    assert [frame.t for frame in frames] == [0.0, 1.0, 2.0]
+    assert len(frames) == len(two_second_frames)
+    for a, b in zip(frames, two_second_frames):
+        a_fields, b_fields = _by_id(a), _by_id(b)
+        for name in b_fields:
+            np.testing.assert_array_equal(a_fields[name], b_fields[name])
+    assert len(read_diagnostics(data)) == len(frames)
+
+
 def test_stream_frames_matches_download(client: Client) -> None:
-    # Enough frames that the stream starts before the job ends.
-    job = client.submit(vortex_scene(8.0, every=0.05, h=0.01, name="stream"))
+    # Enough frames (161) that the stream starts well before the job ends.
+    job = client.submit(vortex_scene(8.0, every=0.05, name="stream"))
     chunks: list[bytes] = []
-    states_while_streaming: set[JobState] = set()
+    live: list[tuple[JobState, int]] = []  # (job state, complete frames so far) at a few points
     for data in client.stream_frames(job.id):
-        if not chunks:
-            states_while_streaming.add(client.get(job.id).state)
         chunks.append(data)
+        if len(chunks) in (1, 5, 25, 50):
+            state = client.get(job.id).state
+            live.append((state, len(read_frames(b"".join(chunks)))))
     streamed = b"".join(chunks)
 
     final = client.wait(job.id, timeout=JOB_TIMEOUT_S)
@@ -82,9 +109,15 @@ def test_stream_frames_matches_download(client: Client) -> None:
     assert len(streamed) == len(downloaded) == final.result_bytes
     assert streamed == downloaded
     assert len(read_frames(streamed)) == final.frames == 161
-    assert states_while_streaming & {JobState.QUEUED, JobState.RUNNING}, (
-        "the stream's first chunk arrived only after the job had finished; it is not live"
+
+    # The stream was live: chunks came while the job ran, and the part
+    # received so far already read as complete frames.
+    assert live and live[0][0] in (JobState.QUEUED, JobState.RUNNING), (
+        f"the stream's first chunk arrived only after the job had finished: {live}"
     )
+    counts = [count for _, count in live]
+    assert counts == sorted(counts)
+    assert any(state == JobState.RUNNING and 0 < count < 161 for state, count in live), live
 
     # Streaming a finished job gives the whole file again.
     assert b"".join(client.stream_frames(job.id)) == downloaded

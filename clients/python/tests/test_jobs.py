@@ -170,3 +170,21 @@ def test_cancel_finished_job_changes_nothing(client: Client) -> None:
     after = client.cancel(job.id)
     assert after.state == JobState.SUCCEEDED
     assert after == client.get(job.id)
+
+
+def test_cancel_queued_job_never_runs(client: Client) -> None:
+    # The session's server has one worker: a long job keeps the next one queued.
+    blocker = client.submit(vortex_scene(1.0e6, every=0.1, name="blocker"))
+    queued = client.submit(vortex_scene(1.0, name="queued"))
+    try:
+        assert client.get(queued.id).state == JobState.QUEUED
+        client.cancel(queued.id)
+        final = client.wait(queued.id, timeout=60)
+        assert final.state == JobState.CANCELLED
+        assert final.started_at is None and final.frames == 0 and final.attempts == 0
+        with pytest.raises(JobNotFound):  # NOT_FOUND: it has no result
+            client.download_bytes(queued.id)
+    finally:
+        client.cancel(blocker.id)
+        client.cancel(queued.id)
+    assert client.wait(blocker.id, timeout=60).state == JobState.CANCELLED

@@ -20,6 +20,15 @@ pub trait Flow2d: Send + Sync {
     /// Where the exact particle positions are known at `t`: maps a start
     /// position to the position at `t`.
     fn exact(&self, x0: f64, y0: f64, t: f64) -> Option<(f64, f64)>;
+    /// A quantity every trajectory keeps (e.g. the distance to a rotation
+    /// axis), for the drift guard.
+    fn conserved(&self, _x: f64, _y: f64) -> Option<f64> {
+        None
+    }
+    /// True when trajectories never leave the unit square.
+    fn keeps_unit_square(&self) -> bool {
+        false
+    }
 }
 
 /// Largest singular value of a 2x2 matrix `[a, b; c, d]`: the norm used in
@@ -66,6 +75,9 @@ impl Flow2d for SolidRotation {
             self.axis[1] + s * dx + c * dy,
         ))
     }
+    fn conserved(&self, x: f64, y: f64) -> Option<f64> {
+        Some((x - self.axis[0]).hypot(y - self.axis[1]))
+    }
 }
 
 /// LeVeque's single-vortex deformation flow on the unit square:
@@ -103,6 +115,10 @@ impl Flow2d for SingleVortex {
     fn exact(&self, x0: f64, y0: f64, t: f64) -> Option<(f64, f64)> {
         let k = (t / self.period).round();
         ((t - k * self.period).abs() <= 1e-9 * self.period).then_some((x0, y0))
+    }
+    fn keeps_unit_square(&self) -> bool {
+        // u = 0 on x = 0, 1 and v = 0 on y = 0, 1.
+        true
     }
 }
 

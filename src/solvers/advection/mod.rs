@@ -33,6 +33,9 @@ pub const DEFAULT_H: f64 = 0.01;
 /// The guard's LCFL bound: beyond it explicit Runge-Kutta schemes are
 /// unstable for rotation.
 pub const MAX_LCFL: f64 = 2.0;
+/// The guard's bound on the drift of a conserved trajectory quantity
+/// (distance to the rotation axis), in units of `h`.
+pub const MAX_DRIFT: f64 = 1.0;
 
 #[derive(Debug, Clone)]
 enum FlowSpec {
@@ -316,28 +319,46 @@ impl Solver for Advect2d {
                 ),
             });
         }
-        // Both flows keep the unit square invariant; allow a margin of h.
         let margin = self.config.h;
-        let bad = self.pos[0]
-            .par_iter()
-            .zip(self.pos[1].par_iter())
-            .position_any(|(&x, &y)| {
-                !(x.is_finite() && y.is_finite())
-                    || x < -margin
-                    || x > 1.0 + margin
-                    || y < -margin
-                    || y > 1.0 + margin
-            });
+        let square = self.flow.keeps_unit_square();
+        let flow = &*self.flow;
+        let (pos, start) = (&self.pos, &self.start);
+        // Largest drift of the flow's conserved quantity, as a fraction of h.
+        let bad = (0..self.c.len()).into_par_iter().find_any(|&i| {
+            let (x, y) = (pos[0][i], pos[1][i]);
+            if !(x.is_finite() && y.is_finite()) {
+                return true;
+            }
+            if square && (x < -margin || x > 1.0 + margin || y < -margin || y > 1.0 + margin) {
+                return true;
+            }
+            match (
+                flow.conserved(x, y),
+                flow.conserved(start[0][i], start[1][i]),
+            ) {
+                (Some(now), Some(then)) => (now - then).abs() > MAX_DRIFT * margin,
+                _ => false,
+            }
+        });
         if let Some(i) = bad {
             let (x, y) = (self.pos[0][i], self.pos[1][i]);
-            let check = if x.is_finite() && y.is_finite() {
-                "left_domain"
+            let (check, what) = if !(x.is_finite() && y.is_finite()) {
+                ("non_finite", "is not finite")
+            } else if square && (x < -margin || x > 1.0 + margin || y < -margin || y > 1.0 + margin)
+            {
+                ("left_domain", "left the unit square")
             } else {
-                "non_finite"
+                (
+                    "invariant_drift",
+                    "drifted off its trajectory by more than h",
+                )
             };
             return Err(Failure {
                 check,
-                detail: format!("particle {i} at ({x:.4}, {y:.4}) at t = {:.6}", self.t),
+                detail: format!(
+                    "particle {i} at ({x:.4}, {y:.4}) {what} at t = {:.6}",
+                    self.t
+                ),
             });
         }
         Ok(())
@@ -519,6 +540,42 @@ mod tests {
             }
             other => panic!("expected the lcfl guard to fire, got {other:?}"),
         }
+    }
+
+    #[test]
+    fn the_guard_reports_euler_spiralling_off_the_circle() {
+        // Forward Euler grows every radius by sqrt(1 + (w dt)^2) per step.
+        let mut s = solver("solid_rotation", "end = 2.0\nintegrator = \"euler\"", 0.05);
+        let plan = Plan {
+            frame_times: vec![0.0, 2.0],
+            dt: Some(0.02), // lcfl 0.126: stable for RK3, not for Euler
+            fields: vec![],
+        };
+        let r = run(
+            &mut s,
+            &plan,
+            &mut Vec::new(),
+            &AtomicBool::new(false),
+            &mut |_| {},
+        )
+        .unwrap();
+        match r.outcome {
+            Outcome::Failed { failure, .. } => {
+                assert_eq!(failure.check, "invariant_drift", "{failure}")
+            }
+            other => panic!("expected the drift guard to fire, got {other:?}"),
+        }
+        // The same step with RK3 stays on the circle.
+        let mut s = solver("solid_rotation", "end = 2.0", 0.05);
+        let r = run(
+            &mut s,
+            &plan,
+            &mut Vec::new(),
+            &AtomicBool::new(false),
+            &mut |_| {},
+        )
+        .unwrap();
+        assert_eq!(r.outcome, Outcome::Completed);
     }
 
     #[test]
