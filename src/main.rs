@@ -42,6 +42,12 @@ enum Command {
         /// Jobs run at once (default: one per two cores).
         #[arg(long)]
         workers: Option<usize>,
+        /// Refuse scenes that start with more particles than this.
+        #[arg(long)]
+        max_particles: Option<u64>,
+        /// Refuse scenes estimated to need more memory than this (bytes, or with K, M, G).
+        #[arg(long, value_parser = parse_bytes)]
+        max_memory: Option<u64>,
     },
     /// Run one scene without a server and write its MCAP log.
     Run {
@@ -108,7 +114,21 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             grpc,
             http,
             workers,
-        } => serve(data_dir, grpc, http, workers),
+            max_particles,
+            max_memory,
+        } => {
+            let mut config = jobs::Config::new(data_dir);
+            if let Some(w) = workers {
+                config.workers = w.max(1);
+            }
+            if let Some(p) = max_particles {
+                config.max_particles = p;
+            }
+            if let Some(m) = max_memory {
+                config.max_memory = m;
+            }
+            serve(config, grpc, http)
+        }
         Command::Run { scene, out } => run(&scene, &out),
         Command::Validate { scene } => validate(&scene),
         Command::Scenes { show } => scenes(show.as_deref()),
@@ -131,12 +151,30 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
         .build()?)
 }
 
-fn serve(
-    data_dir: PathBuf,
-    grpc: SocketAddr,
-    http: SocketAddr,
-    workers: Option<usize>,
-) -> Result<ExitCode> {
+/// Parses a byte count such as `8G`, `512M` or `1000000`.
+fn parse_bytes(s: &str) -> Result<u64, String> {
+    let t = s.trim();
+    let (digits, scale) = match t.char_indices().last() {
+        Some((i, c)) if c.is_ascii_alphabetic() => {
+            let scale = match c.to_ascii_uppercase() {
+                'K' => 1u64 << 10,
+                'M' => 1 << 20,
+                'G' => 1 << 30,
+                'T' => 1 << 40,
+                _ => return Err(format!("unknown unit {c:?} in {s:?}; use K, M, G or T")),
+            };
+            (&t[..i], scale)
+        }
+        _ => (t, 1),
+    };
+    let n: f64 = digits
+        .trim()
+        .parse()
+        .map_err(|_| format!("expected a byte count such as 8G, got {s:?}"))?;
+    Ok((n * scale as f64) as u64)
+}
+
+fn serve(config: jobs::Config, grpc: SocketAddr, http: SocketAddr) -> Result<ExitCode> {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
         .with_env_filter(
@@ -144,15 +182,12 @@ fn serve(
                 .unwrap_or_else(|_| "partiflow=info".into()),
         )
         .init();
-    let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
-    let workers = workers.unwrap_or((cores / 2).max(1));
     let rt = runtime()?;
+    let data_dir = config.data_dir.clone();
+    let workers = config.workers;
     rt.block_on(async move {
-        let jobs = Jobs::open(&jobs::Config {
-            data_dir: data_dir.clone(),
-            workers,
-        })
-        .with_context(|| format!("opening the data directory {}", data_dir.display()))?;
+        let jobs = Jobs::open(&config)
+            .with_context(|| format!("opening the data directory {}", data_dir.display()))?;
         let (g, h, bound) = partiflow::api::bind(grpc, http).await?;
         let handles = jobs.spawn_workers();
         println!("listening grpc={} http={}", bound.grpc, bound.http);

@@ -62,6 +62,12 @@ pub fn job_to_proto(j: &JobRecord) -> v1::Job {
         end_time: j.end_time,
         attempts: j.attempts,
         result_bytes: j.result_bytes,
+        estimate: Some(v1::Estimate {
+            particles: j.estimate.particles as u64,
+            steps: j.estimate.steps,
+            wall_s: j.estimate.wall_s,
+            memory_bytes: j.estimate.memory_bytes,
+        }),
     }
 }
 
@@ -72,6 +78,7 @@ pub fn status(e: JobError) -> Status {
         JobError::Scene(e) => Status::invalid_argument(e.to_string()),
         JobError::NotFound(_) | JobError::NoResult(_) => Status::not_found(e.to_string()),
         JobError::NotReady(m) => Status::failed_precondition(m),
+        JobError::TooLarge(m) => Status::resource_exhausted(m),
         JobError::Store(e) => Status::internal(e.to_string()),
         JobError::Io(e) => Status::internal(format!("result file: {e}")),
     }

@@ -46,6 +46,16 @@ pub struct JobView {
     attempts: u32,
     result_bytes: u64,
     result_url: Option<String>,
+    estimate: EstimateView,
+}
+
+/// A job's estimate as JSON.
+#[derive(Debug, Serialize)]
+pub struct EstimateView {
+    particles: usize,
+    steps: Option<u64>,
+    wall_s: Option<f64>,
+    memory_bytes: u64,
 }
 
 fn rfc3339(ms: i64) -> String {
@@ -73,6 +83,12 @@ impl From<&JobRecord> for JobView {
             result_bytes: j.result_bytes,
             result_url: (j.state.is_terminal() && j.result_bytes > 0)
                 .then(|| format!("/api/jobs/{}/result.mcap", j.id)),
+            estimate: EstimateView {
+                particles: j.estimate.particles,
+                steps: j.estimate.steps,
+                wall_s: j.estimate.wall_s,
+                memory_bytes: j.estimate.memory_bytes,
+            },
         }
     }
 }
@@ -86,6 +102,7 @@ impl From<JobError> for HttpError {
             JobError::Scene(_) => StatusCode::BAD_REQUEST,
             JobError::NotFound(_) | JobError::NoResult(_) => StatusCode::NOT_FOUND,
             JobError::NotReady(_) => StatusCode::CONFLICT,
+            JobError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             JobError::Store(_) | JobError::Io(_) => StatusCode::INTERNAL_SERVER_ERROR,
         };
         HttpError(code, e.to_string())

@@ -17,7 +17,7 @@ pub use stream::{read_result, stream_log, Chunk, CHUNK_SIZE};
 use std::collections::HashMap;
 use std::fs::File;
 use std::io::BufWriter;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicU8, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
@@ -43,6 +43,9 @@ pub enum JobError {
     /// The job exists but has no result file.
     #[error("job {0} has no result: it never started")]
     NoResult(String),
+    /// The scene's estimated cost exceeds the server's limits.
+    #[error("{0}")]
+    TooLarge(String),
     /// The job is in a state that does not allow the request.
     #[error("{0}")]
     NotReady(String),
@@ -101,6 +104,38 @@ pub struct Config {
     pub data_dir: PathBuf,
     /// Jobs run at once.
     pub workers: usize,
+    /// Largest particle count a scene may start with.
+    pub max_particles: u64,
+    /// Largest estimated peak memory of one job, in bytes.
+    pub max_memory: u64,
+}
+
+impl Config {
+    /// Defaults for `data_dir`: one worker per two cores, at most 10^8
+    /// particles and three quarters of the machine's memory per job.
+    pub fn new(data_dir: impl Into<PathBuf>) -> Config {
+        let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+        Config {
+            data_dir: data_dir.into(),
+            workers: (cores / 2).max(1),
+            max_particles: 100_000_000,
+            max_memory: physical_memory().map_or(8 << 30, |m| m / 4 * 3),
+        }
+    }
+}
+
+/// Total physical memory in bytes, where the system tells.
+pub fn physical_memory() -> Option<u64> {
+    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let kb: u64 = info
+        .lines()
+        .find_map(|l| l.strip_prefix("MemTotal:"))?
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    Some(kb * 1024)
 }
 
 /// The job service: shared by the API handlers and the workers.
@@ -113,6 +148,8 @@ pub struct Jobs {
     shutting_down: AtomicBool,
     frames_written: AtomicU64,
     workers: usize,
+    max_particles: u64,
+    max_memory: u64,
 }
 
 /// Unix milliseconds now.
@@ -137,16 +174,12 @@ impl Jobs {
     pub fn open(config: &Config) -> Result<Arc<Jobs>, JobError> {
         std::fs::create_dir_all(config.data_dir.join("results"))?;
         let store = SqliteStore::open(&config.data_dir.join("jobs.sqlite"))?;
-        Self::with_store(Arc::new(store), &config.data_dir, config.workers)
+        Self::with_store(Arc::new(store), config)
     }
 
     /// The service over any store.
-    pub fn with_store(
-        store: Arc<dyn JobStore>,
-        data_dir: &Path,
-        workers: usize,
-    ) -> Result<Arc<Jobs>, JobError> {
-        let results = data_dir.join("results");
+    pub fn with_store(store: Arc<dyn JobStore>, config: &Config) -> Result<Arc<Jobs>, JobError> {
+        let results = config.data_dir.join("results");
         std::fs::create_dir_all(&results)?;
         let requeued = store
             .requeue_running("interrupted: the server stopped while this job ran; re-queued")?;
@@ -162,7 +195,9 @@ impl Jobs {
             wake: Notify::new(),
             shutting_down: AtomicBool::new(false),
             frames_written: AtomicU64::new(0),
-            workers: workers.max(1),
+            workers: config.workers.max(1),
+            max_particles: config.max_particles,
+            max_memory: config.max_memory,
         }))
     }
 
@@ -208,9 +243,24 @@ impl Jobs {
             .ok_or_else(|| JobError::NotFound(id.to_string()))
     }
 
-    /// Validates and queues a scene.
+    /// Validates and queues a scene, refusing one whose estimate exceeds
+    /// the limits (before anything is allocated).
     pub fn submit(&self, scene_toml: &str) -> Result<JobRecord, JobError> {
-        let (scene, _configured) = validate(scene_toml)?;
+        let (scene, configured) = validate(scene_toml)?;
+        let estimate = solvers::cost(&scene, configured.as_ref());
+        if estimate.particles as u64 > self.max_particles {
+            return Err(JobError::TooLarge(format!(
+                "the scene starts with {} particles; this server's limit is {} (--max-particles)",
+                estimate.particles, self.max_particles
+            )));
+        }
+        if estimate.memory_bytes > self.max_memory {
+            return Err(JobError::TooLarge(format!(
+                "the scene needs an estimated {:.2} GB; this server's limit is {:.2} GB (--max-memory)",
+                estimate.memory_bytes as f64 / 1e9,
+                self.max_memory as f64 / 1e9
+            )));
+        }
         let job = JobRecord {
             id: uuid::Uuid::now_v7().simple().to_string(),
             state: JobState::Queued,
@@ -228,6 +278,7 @@ impl Jobs {
             end_time: scene.time.end,
             attempts: 0,
             result_bytes: 0,
+            estimate,
         };
         self.store.insert(&job)?;
         tracing::info!(job = %job.id, scene = %job.scene_name, "queued");

@@ -6,6 +6,8 @@ use std::sync::Mutex;
 
 use rusqlite::{params, Connection, OptionalExtension, Row};
 
+use crate::solvers::Cost;
+
 /// Where a job is in its life.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum JobState {
@@ -91,6 +93,8 @@ pub struct JobRecord {
     pub attempts: u32,
     /// Bytes of the result file committed so far.
     pub result_bytes: u64,
+    /// The cost estimated at submission.
+    pub estimate: Cost,
 }
 
 /// Errors of a job store.
@@ -195,7 +199,11 @@ CREATE TABLE IF NOT EXISTS jobs (
     sim_time REAL NOT NULL DEFAULT 0,
     end_time REAL NOT NULL,
     attempts INTEGER NOT NULL DEFAULT 0,
-    result_bytes INTEGER NOT NULL DEFAULT 0
+    result_bytes INTEGER NOT NULL DEFAULT 0,
+    est_particles INTEGER NOT NULL DEFAULT 0,
+    est_steps INTEGER,
+    est_wall_s REAL,
+    est_memory INTEGER NOT NULL DEFAULT 0
 );
 CREATE INDEX IF NOT EXISTS jobs_state ON jobs (state, seq);
 CREATE TABLE IF NOT EXISTS frames (
@@ -209,7 +217,8 @@ CREATE TABLE IF NOT EXISTS frames (
 
 const COLUMNS: &str =
     "id, state, progress, error, scene_toml, scene_name, solver, submitted_at_ms, \
-    started_at_ms, finished_at_ms, frames, steps, sim_time, end_time, attempts, result_bytes";
+    started_at_ms, finished_at_ms, frames, steps, sim_time, end_time, attempts, result_bytes, \
+    est_particles, est_steps, est_wall_s, est_memory";
 
 fn from_row(row: &Row<'_>) -> rusqlite::Result<(JobRecord, String)> {
     let state: String = row.get(1)?;
@@ -231,6 +240,12 @@ fn from_row(row: &Row<'_>) -> rusqlite::Result<(JobRecord, String)> {
             end_time: row.get(13)?,
             attempts: row.get::<_, i64>(14)? as u32,
             result_bytes: row.get::<_, i64>(15)? as u64,
+            estimate: Cost {
+                particles: row.get::<_, i64>(16)? as usize,
+                steps: row.get::<_, Option<i64>>(17)?.map(|s| s as u64),
+                wall_s: row.get(18)?,
+                memory_bytes: row.get::<_, i64>(19)? as u64,
+            },
         },
         state,
     ))
@@ -267,7 +282,7 @@ impl SqliteStore {
 impl JobStore for SqliteStore {
     fn insert(&self, j: &JobRecord) -> Result<(), StoreError> {
         self.conn().execute(
-            &format!("INSERT INTO jobs ({COLUMNS}) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16)"),
+            &format!("INSERT INTO jobs ({COLUMNS}) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18, ?19, ?20)"),
             params![
                 j.id,
                 j.state.as_str(),
@@ -284,7 +299,11 @@ impl JobStore for SqliteStore {
                 j.sim_time,
                 j.end_time,
                 j.attempts as i64,
-                j.result_bytes as i64
+                j.result_bytes as i64,
+                j.estimate.particles as i64,
+                j.estimate.steps.map(|s| s as i64),
+                j.estimate.wall_s,
+                j.estimate.memory_bytes as i64
             ],
         )?;
         Ok(())
@@ -462,6 +481,12 @@ mod tests {
             end_time: 1.0,
             attempts: 0,
             result_bytes: 0,
+            estimate: Cost {
+                particles: 10,
+                steps: Some(5),
+                wall_s: None,
+                memory_bytes: 100,
+            },
         }
     }
 

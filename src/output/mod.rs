@@ -8,7 +8,7 @@
 //! last complete frame. [`McapLog::finish`] adds the summary and index.
 mod read;
 
-pub use read::{read_log, DecodedFrame, LogContents};
+pub use read::{read_log, DecodedFrame, DecodedGrid, LogContents};
 
 use std::borrow::Cow;
 use std::collections::BTreeMap;
@@ -20,12 +20,14 @@ use prost::Message as _;
 
 use crate::proto::foxglove;
 use crate::scene::{Compression, Precision};
-use crate::solvers::{Diagnostics, Frame, Value};
+use crate::solvers::{Diagnostics, Frame, GridField, Value};
 
 /// Topic of the particle frames.
 pub const PARTICLES_TOPIC: &str = "/particles";
 /// Topic of the per-frame diagnostics.
 pub const DIAGNOSTICS_TOPIC: &str = "/diagnostics";
+/// Prefix of the mesh-field topics (`/grid/phi`).
+pub const GRID_TOPIC_PREFIX: &str = "/grid/";
 
 /// Errors while writing a log.
 #[derive(Debug, thiserror::Error)]
@@ -88,6 +90,9 @@ pub struct McapLog<W: Write> {
     writer: mcap::Writer<NoSeek<Committing<W>>>,
     particles: u16,
     diagnostics: u16,
+    grid_schema: u16,
+    /// `/grid/<name>` channels, added when a frame first carries the grid.
+    grids: Vec<(String, u16)>,
     precision: Precision,
     sequence: u32,
     buf: Vec<u8>,
@@ -148,11 +153,15 @@ impl<W: Write> McapLog<W> {
             DIAGNOSTICS_SCHEMA.as_bytes(),
         )?;
         let diagnostics = writer.add_channel(ds, DIAGNOSTICS_TOPIC, "json", &BTreeMap::new())?;
+        let grid_schema =
+            writer.add_schema("foxglove.Grid", "protobuf", crate::proto::GRID_SCHEMA)?;
         writer.flush()?;
         Ok(McapLog {
             writer,
             particles,
             diagnostics,
+            grid_schema,
+            grids: Vec::new(),
             precision: info.precision,
             sequence: 0,
             buf: Vec::new(),
@@ -180,6 +189,35 @@ impl<W: Write> McapLog<W> {
             },
             &self.buf,
         )?;
+        for grid in &frame.grids {
+            let channel = match self.grids.iter().find(|(n, _)| *n == grid.name) {
+                Some((_, id)) => *id,
+                None => {
+                    let topic = format!("{GRID_TOPIC_PREFIX}{}", grid.name);
+                    let id = self.writer.add_channel(
+                        self.grid_schema,
+                        &topic,
+                        "protobuf",
+                        &BTreeMap::new(),
+                    )?;
+                    self.grids.push((grid.name.clone(), id));
+                    id
+                }
+            };
+            self.buf.clear();
+            grid_message(frame.t, grid, self.precision)
+                .encode(&mut self.buf)
+                .map_err(io::Error::other)?;
+            self.writer.write_to_known_channel(
+                &MessageHeader {
+                    channel_id: channel,
+                    sequence: self.sequence,
+                    log_time,
+                    publish_time: log_time,
+                },
+                &self.buf,
+            )?;
+        }
         let json = diagnostics_json(diagnostics);
         self.writer.write_to_known_channel(
             &MessageHeader {
@@ -226,6 +264,68 @@ pub fn diagnostics_json(d: &Diagnostics) -> String {
     serde_json::Value::Object(map).to_string()
 }
 
+fn timestamp(t: f64) -> prost_types::Timestamp {
+    let seconds = t.floor();
+    prost_types::Timestamp {
+        seconds: seconds as i64,
+        nanos: ((t - seconds) * 1e9).round().min(999_999_999.0) as i32,
+    }
+}
+
+fn identity_pose(position: [f64; 2]) -> foxglove::Pose {
+    foxglove::Pose {
+        position: Some(foxglove::Vector3 {
+            x: position[0],
+            y: position[1],
+            z: 0.0,
+        }),
+        orientation: Some(foxglove::Quaternion {
+            x: 0.0,
+            y: 0.0,
+            z: 0.0,
+            w: 1.0,
+        }),
+    }
+}
+
+/// Packs a mesh field as a `foxglove.Grid` in the x-y plane: the pose is
+/// the corner of cell (0, 0), rows run along x, one row per y.
+pub fn grid_message(t: f64, g: &GridField, precision: Precision) -> foxglove::Grid {
+    use foxglove::packed_element_field::NumericType;
+    let (size, kind) = match precision {
+        Precision::F32 => (4usize, NumericType::Float32),
+        Precision::F64 => (8usize, NumericType::Float64),
+    };
+    let mut data = Vec::with_capacity(g.values.len() * size);
+    for &v in &g.values {
+        match precision {
+            Precision::F32 => data.extend_from_slice(&(v as f32).to_le_bytes()),
+            Precision::F64 => data.extend_from_slice(&v.to_le_bytes()),
+        }
+    }
+    foxglove::Grid {
+        timestamp: Some(timestamp(t)),
+        frame_id: "world".into(),
+        pose: Some(identity_pose([
+            g.origin[0] - 0.5 * g.spacing[0],
+            g.origin[1] - 0.5 * g.spacing[1],
+        ])),
+        column_count: g.nx as u32,
+        cell_size: Some(foxglove::Vector2 {
+            x: g.spacing[0],
+            y: g.spacing[1],
+        }),
+        row_stride: (g.nx * size) as u32,
+        cell_stride: size as u32,
+        fields: vec![foxglove::PackedElementField {
+            name: g.name.clone(),
+            offset: 0,
+            r#type: kind as i32,
+        }],
+        data,
+    }
+}
+
 /// Packs a frame as a `foxglove.PointCloud`: `x`, `y`, `z` (0 beyond the
 /// frame's dimension) then each field, little-endian, interleaved per point.
 pub fn point_cloud(frame: &Frame, precision: Precision) -> foxglove::PointCloud {
@@ -256,26 +356,10 @@ pub fn point_cloud(frame: &Frame, precision: Precision) -> foxglove::PointCloud 
             }
         }
     }
-    let seconds = frame.t.floor();
     foxglove::PointCloud {
-        timestamp: Some(prost_types::Timestamp {
-            seconds: seconds as i64,
-            nanos: ((frame.t - seconds) * 1e9).round().min(999_999_999.0) as i32,
-        }),
+        timestamp: Some(timestamp(frame.t)),
         frame_id: "world".into(),
-        pose: Some(foxglove::Pose {
-            position: Some(foxglove::Vector3 {
-                x: 0.0,
-                y: 0.0,
-                z: 0.0,
-            }),
-            orientation: Some(foxglove::Quaternion {
-                x: 0.0,
-                y: 0.0,
-                z: 0.0,
-                w: 1.0,
-            }),
-        }),
+        pose: Some(identity_pose([0.0, 0.0])),
         point_stride: stride as u32,
         fields: names
             .iter()
@@ -304,6 +388,7 @@ mod tests {
                 (0..n).map(|i| -(i as f64)).collect(),
             ],
             fields: vec![("c".into(), (0..n).map(|i| (i % 2) as f64).collect())],
+            grids: Vec::new(),
         }
     }
 
@@ -363,6 +448,32 @@ mod tests {
             let summary = mcap::Summary::read(&bytes).unwrap().expect("a summary");
             assert_eq!(summary.stats.unwrap().message_count, 6);
         }
+    }
+
+    #[test]
+    fn mesh_fields_go_to_their_own_grid_channels() {
+        let mut f = frame(0.5, 2);
+        f.grids.push(GridField {
+            name: "phi".into(),
+            origin: [1.0, 2.0],
+            spacing: [0.5, 0.25],
+            nx: 3,
+            ny: 2,
+            values: vec![0.0, 1.0, 2.0, 3.0, 4.0, 5.0],
+        });
+        let mut log = McapLog::create(Vec::new(), &info(Precision::F32), Box::new(|_| {})).unwrap();
+        log.write_frame(&f, &diag(0.5)).unwrap();
+        log.write_frame(&f, &diag(0.5)).unwrap();
+        let bytes = log.finish().unwrap();
+        let contents = read_log(&bytes).unwrap();
+        assert_eq!(contents.grids.len(), 2);
+        let g = &contents.grids[1];
+        assert_eq!((g.name.as_str(), g.nx, g.ny), ("phi", 3, 2));
+        assert_eq!(g.corner, [0.75, 1.875]);
+        assert_eq!(g.spacing, [0.5, 0.25]);
+        assert_eq!(g.values[4], 4.0);
+        let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+        assert!(summary.channels.values().any(|c| c.topic == "/grid/phi"));
     }
 
     #[test]

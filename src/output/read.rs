@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 use mcap::records::Record;
 use prost::Message as _;
 
-use super::{DIAGNOSTICS_TOPIC, PARTICLES_TOPIC};
+use super::{DIAGNOSTICS_TOPIC, GRID_TOPIC_PREFIX, PARTICLES_TOPIC};
 use crate::proto::foxglove;
 
 /// One `/particles` message, decoded.
@@ -28,6 +28,25 @@ impl DecodedFrame {
     }
 }
 
+/// One `/grid/<name>` message, decoded.
+#[derive(Debug, Clone)]
+pub struct DecodedGrid {
+    /// Simulated time.
+    pub t: f64,
+    /// Field name.
+    pub name: String,
+    /// Corner of cell (0, 0).
+    pub corner: [f64; 2],
+    /// Cell size.
+    pub spacing: [f64; 2],
+    /// Cells along x.
+    pub nx: usize,
+    /// Cells along y.
+    pub ny: usize,
+    /// Values, x fastest.
+    pub values: Vec<f64>,
+}
+
 /// What a log holds.
 #[derive(Debug, Clone, Default)]
 pub struct LogContents {
@@ -35,6 +54,8 @@ pub struct LogContents {
     pub frames: Vec<DecodedFrame>,
     /// `/diagnostics` messages in file order.
     pub diagnostics: Vec<serde_json::Value>,
+    /// `/grid/<name>` messages in file order.
+    pub grids: Vec<DecodedGrid>,
     /// Metadata records by name.
     pub metadata: BTreeMap<String, BTreeMap<String, String>>,
     /// True when the log ends with its footer (it was finished).
@@ -84,6 +105,9 @@ pub fn read_log(bytes: &[u8]) -> Result<LogContents, ReadError> {
                         let t = header.log_time as f64 * 1e-9;
                         match topic {
                             Some(PARTICLES_TOPIC) => out.frames.push(decode_point_cloud(t, &data)?),
+                            Some(topic) if topic.starts_with(GRID_TOPIC_PREFIX) => {
+                                out.grids.push(decode_grid(t, &data)?)
+                            }
                             Some(DIAGNOSTICS_TOPIC) => out.diagnostics.push(
                                 serde_json::from_slice(&data)
                                     .map_err(|e| ReadError::Decode(e.to_string()))?,
@@ -147,4 +171,44 @@ fn decode_point_cloud(t: f64, data: &[u8]) -> Result<DecodedFrame, ReadError> {
         fields.push((f.name.clone(), values));
     }
     Ok(DecodedFrame { t, fields })
+}
+
+fn decode_grid(t: f64, data: &[u8]) -> Result<DecodedGrid, ReadError> {
+    use foxglove::packed_element_field::NumericType;
+    let g = foxglove::Grid::decode(data).map_err(|e| ReadError::Decode(e.to_string()))?;
+    let bad = |what: &str| ReadError::Decode(format!("grid: {what}"));
+    let field = g.fields.first().ok_or_else(|| bad("no field"))?;
+    let size = match NumericType::try_from(field.r#type) {
+        Ok(NumericType::Float32) => 4,
+        Ok(NumericType::Float64) => 8,
+        _ => return Err(bad("unsupported type")),
+    };
+    let nx = g.column_count as usize;
+    let (row, cell) = (g.row_stride as usize, g.cell_stride as usize);
+    if nx == 0 || cell < size || row < nx * cell || g.data.len() % row != 0 {
+        return Err(bad("inconsistent strides"));
+    }
+    let ny = g.data.len() / row;
+    let mut values = Vec::with_capacity(nx * ny);
+    for j in 0..ny {
+        for i in 0..nx {
+            let at = j * row + i * cell + field.offset as usize;
+            values.push(if size == 4 {
+                f32::from_le_bytes(g.data[at..at + 4].try_into().expect("4 bytes")) as f64
+            } else {
+                f64::from_le_bytes(g.data[at..at + 8].try_into().expect("8 bytes"))
+            });
+        }
+    }
+    let pos = g.pose.and_then(|p| p.position).unwrap_or_default();
+    let cs = g.cell_size.unwrap_or_default();
+    Ok(DecodedGrid {
+        t,
+        name: field.name.clone(),
+        corner: [pos.x, pos.y],
+        spacing: [cs.x, cs.y],
+        nx,
+        ny,
+        values,
+    })
 }

@@ -28,6 +28,25 @@ pub struct Frame {
     pub positions: Vec<Vec<f64>>,
     /// Requested fields in request order: name and one value per particle.
     pub fields: Vec<(String, Vec<f64>)>,
+    /// Requested mesh fields (written as `/grid/<name>`).
+    pub grids: Vec<GridField>,
+}
+
+/// A scalar field on a regular 2D mesh, for the `/grid/<name>` channels.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct GridField {
+    /// Field name (the channel is `/grid/<name>`).
+    pub name: String,
+    /// Position of the centre of cell (0, 0).
+    pub origin: [f64; 2],
+    /// Cell size along x and y.
+    pub spacing: [f64; 2],
+    /// Cells along x.
+    pub nx: usize,
+    /// Cells along y.
+    pub ny: usize,
+    /// Values, x fastest (`values[j * nx + i]`).
+    pub values: Vec<f64>,
 }
 
 impl Frame {
@@ -122,6 +141,45 @@ pub struct Estimate {
     pub state_bytes: u64,
 }
 
+/// What a run will cost, estimated before anything is allocated.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Cost {
+    /// Particles at t = 0.
+    pub particles: usize,
+    /// Steps to the end time (`None` when the step is only known once built).
+    pub steps: Option<u64>,
+    /// Wall-clock seconds on this machine's threads (`None` with `steps`).
+    pub wall_s: Option<f64>,
+    /// Peak bytes: the solver's state plus one frame being written.
+    pub memory_bytes: u64,
+}
+
+/// Estimates the cost of running `configured` for `scene`: the step count
+/// from the fixed or initial stable step, the time from the method's
+/// measured cost per particle-step, the memory from its state and a frame.
+pub fn cost(scene: &Scene, configured: &dyn Configured) -> Cost {
+    let e = configured.estimate();
+    let frames = scene.frame_times().len() as u64;
+    let end = scene.time.end;
+    let steps = match scene.time.dt.or_else(|| configured.initial_dt()) {
+        _ if end == 0.0 => Some(0),
+        Some(dt) if dt > 0.0 => Some((end / dt).ceil() as u64 + frames),
+        _ => None,
+    };
+    let threads = rayon::current_num_threads().max(1) as f64;
+    let wall_s = steps
+        .map(|s| s as f64 * e.particles as f64 * configured.seconds_per_particle_step() / threads);
+    let columns = 3 + configured.fields().len() as u64;
+    // The frame's copy of every column, and its packed message.
+    let frame_bytes = e.particles as u64 * columns * (8 + 8);
+    Cost {
+        particles: e.particles,
+        steps,
+        wall_s,
+        memory_bytes: e.state_bytes + frame_bytes,
+    }
+}
+
 /// A numerical method advancing a particle set in time.
 pub trait Solver: Send {
     /// Current simulated time.
@@ -148,6 +206,15 @@ pub trait Configured: Send {
     fn fields(&self) -> &[String];
     /// Size of the run before it allocates.
     fn estimate(&self) -> Estimate;
+    /// The stable step at t = 0 where it is known before building.
+    fn initial_dt(&self) -> Option<f64> {
+        None
+    }
+    /// Measured single-thread cost of one step per particle, in seconds
+    /// (from `partiflow bench`); used for the wall-time estimate.
+    fn seconds_per_particle_step(&self) -> f64 {
+        1e-7
+    }
     /// Allocates the initial state.
     fn build(self: Box<Self>) -> Box<dyn Solver>;
 }

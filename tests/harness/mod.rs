@@ -23,11 +23,13 @@ pub struct Server {
 
 impl Server {
     pub async fn start(data_dir: &Path, workers: usize) -> Server {
-        let jobs = Jobs::open(&Config {
-            data_dir: data_dir.to_path_buf(),
-            workers,
-        })
-        .expect("open the data directory");
+        let mut config = Config::new(data_dir);
+        config.workers = workers;
+        Server::start_with(config).await
+    }
+
+    pub async fn start_with(config: Config) -> Server {
+        let jobs = Jobs::open(&config).expect("open the data directory");
         let (g, h, bound) = partiflow::api::bind(
             "127.0.0.1:0".parse().unwrap(),
             "127.0.0.1:0".parse().unwrap(),

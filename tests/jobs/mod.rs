@@ -337,3 +337,55 @@ async fn a_blow_up_fails_the_job_with_the_diagnosis_and_keeps_its_frames() {
     server.stop().await;
     let _ = Duration::ZERO;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn oversized_scenes_are_refused_before_they_allocate() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = partiflow::jobs::Config::new(dir.path());
+    config.max_particles = 5_000;
+    config.max_memory = 1 << 19;
+    let server = Server::start_with(config).await;
+    let mut client = server.client().await;
+    // 10^4 particles against a limit of 5000.
+    let big = advect_scene("big", "single_vortex", 0.01, 1.0, 1.0, "");
+    let status = client
+        .submit_job(v1::SubmitJobRequest { scene_toml: big })
+        .await
+        .expect_err("refused");
+    assert_eq!(status.code(), tonic::Code::ResourceExhausted);
+    assert!(
+        status.message().contains("10000 particles")
+            && status.message().contains("--max-particles"),
+        "{}",
+        status.message()
+    );
+    // 4900 particles fit the count, not the 512 KiB memory limit.
+    let heavy = advect_scene("heavy", "single_vortex", 1.0 / 70.0, 1.0, 1.0, "");
+    let status = client
+        .submit_job(v1::SubmitJobRequest { scene_toml: heavy })
+        .await
+        .expect_err("refused");
+    assert_eq!(status.code(), tonic::Code::ResourceExhausted);
+    assert!(
+        status.message().contains("--max-memory"),
+        "{}",
+        status.message()
+    );
+    // A small one is accepted, with its estimate.
+    let job = submit(&mut client, &quick_scene("small")).await;
+    let e = job.estimate.unwrap();
+    assert_eq!(e.particles, 400);
+    // 0.5 of simulated time at lcfl 0.03 on omega = 2 pi, plus one step per frame.
+    assert_eq!(
+        e.steps,
+        Some((0.5 * 2.0 * std::f64::consts::PI / 0.03).ceil() as u64 + 6)
+    );
+    assert!(e.wall_s.unwrap() > 0.0 && e.memory_bytes > 400 * 8);
+    let listed = client
+        .list_jobs(v1::ListJobsRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(listed.jobs.len(), 1, "refused scenes are not stored");
+    server.stop().await;
+}

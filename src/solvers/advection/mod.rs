@@ -153,6 +153,20 @@ impl Configured for AdvectConfig {
         }
     }
 
+    fn initial_dt(&self) -> Option<f64> {
+        // The flows' largest pattern gradient over the unit square.
+        let grad_max = match &self.flow {
+            FlowSpec::Rotation(r) => norm2(r.pattern_gradient(0.0, 0.0)),
+            FlowSpec::Vortex(_) => 2.0 * std::f64::consts::PI,
+        };
+        Some(self.lcfl / grad_max)
+    }
+
+    fn seconds_per_particle_step(&self) -> f64 {
+        // Three stages of a few transcendentals: measured ~1.5e-7 s on one core.
+        1.5e-7
+    }
+
     fn build(self: Box<Self>) -> Box<dyn Solver> {
         Box::new(Advect2d::new(*self))
     }
@@ -286,6 +300,7 @@ impl Solver for Advect2d {
             dim: 2,
             positions: vec![self.pos[0].clone(), self.pos[1].clone()],
             fields,
+            grids: Vec::new(),
         }
     }
 

@@ -25,39 +25,41 @@ _sym_db = _symbol_database.Default()
 from google.protobuf import timestamp_pb2 as google_dot_protobuf_dot_timestamp__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1dpartiflow/v1/simulation.proto\x12\x0cpartiflow.v1\x1a\x1fgoogle/protobuf/timestamp.proto\"\xfb\x02\n\x03Job\x12\n\n\x02id\x18\x01 \x01(\t\x12%\n\x05state\x18\x02 \x01(\x0e\x32\x16.partiflow.v1.JobState\x12\x10\n\x08progress\x18\x03 \x01(\x01\x12\r\n\x05\x65rror\x18\x04 \x01(\t\x12\x30\n\x0csubmitted_at\x18\x05 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12.\n\nstarted_at\x18\x06 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12/\n\x0b\x66inished_at\x18\x07 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12\x12\n\nscene_name\x18\x08 \x01(\t\x12\x0e\n\x06solver\x18\t \x01(\t\x12\x0e\n\x06\x66rames\x18\n \x01(\x04\x12\r\n\x05steps\x18\x0b \x01(\x04\x12\x10\n\x08sim_time\x18\x0c \x01(\x01\x12\x10\n\x08\x65nd_time\x18\r \x01(\x01\x12\x10\n\x08\x61ttempts\x18\x0e \x01(\r\x12\x14\n\x0cresult_bytes\x18\x0f \x01(\x04\"&\n\x10SubmitJobRequest\x12\x12\n\nscene_toml\x18\x01 \x01(\t\"\x1b\n\rGetJobRequest\x12\n\n\x02id\x18\x01 \x01(\t\"G\n\x0fListJobsRequest\x12%\n\x05state\x18\x01 \x01(\x0e\x32\x16.partiflow.v1.JobState\x12\r\n\x05limit\x18\x02 \x01(\r\"3\n\x10ListJobsResponse\x12\x1f\n\x04jobs\x18\x01 \x03(\x0b\x32\x11.partiflow.v1.Job\"\x1e\n\x10\x43\x61ncelJobRequest\x12\n\n\x02id\x18\x01 \x01(\t\"\x1d\n\x0fWatchJobRequest\x12\n\n\x02id\x18\x01 \x01(\t\"T\n\x08JobEvent\x12(\n\x04kind\x18\x01 \x01(\x0e\x32\x1a.partiflow.v1.JobEventKind\x12\x1e\n\x03job\x18\x02 \x01(\x0b\x32\x11.partiflow.v1.Job\"!\n\x13StreamFramesRequest\x12\n\n\x02id\x18\x01 \x01(\t\"#\n\x15\x44ownloadResultRequest\x12\n\n\x02id\x18\x01 \x01(\t\")\n\tDataChunk\x12\x0e\n\x06offset\x18\x01 \x01(\x04\x12\x0c\n\x04\x64\x61ta\x18\x02 \x01(\x0c*\x9a\x01\n\x08JobState\x12\x19\n\x15JOB_STATE_UNSPECIFIED\x10\x00\x12\x14\n\x10JOB_STATE_QUEUED\x10\x01\x12\x15\n\x11JOB_STATE_RUNNING\x10\x02\x12\x17\n\x13JOB_STATE_SUCCEEDED\x10\x03\x12\x14\n\x10JOB_STATE_FAILED\x10\x04\x12\x17\n\x13JOB_STATE_CANCELLED\x10\x05*\xac\x01\n\x0cJobEventKind\x12\x1e\n\x1aJOB_EVENT_KIND_UNSPECIFIED\x10\x00\x12\x1b\n\x17JOB_EVENT_KIND_SNAPSHOT\x10\x01\x12 \n\x1cJOB_EVENT_KIND_STATE_CHANGED\x10\x02\x12\x1b\n\x17JOB_EVENT_KIND_PROGRESS\x10\x03\x12 \n\x1cJOB_EVENT_KIND_FRAME_WRITTEN\x10\x04\x32\xfd\x03\n\x11SimulationService\x12>\n\tSubmitJob\x12\x1e.partiflow.v1.SubmitJobRequest\x1a\x11.partiflow.v1.Job\x12\x38\n\x06GetJob\x12\x1b.partiflow.v1.GetJobRequest\x1a\x11.partiflow.v1.Job\x12I\n\x08ListJobs\x12\x1d.partiflow.v1.ListJobsRequest\x1a\x1e.partiflow.v1.ListJobsResponse\x12>\n\tCancelJob\x12\x1e.partiflow.v1.CancelJobRequest\x1a\x11.partiflow.v1.Job\x12\x43\n\x08WatchJob\x12\x1d.partiflow.v1.WatchJobRequest\x1a\x16.partiflow.v1.JobEvent0\x01\x12L\n\x0cStreamFrames\x12!.partiflow.v1.StreamFramesRequest\x1a\x17.partiflow.v1.DataChunk0\x01\x12P\n\x0e\x44ownloadResult\x12#.partiflow.v1.DownloadResultRequest\x1a\x17.partiflow.v1.DataChunk0\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1dpartiflow/v1/simulation.proto\x12\x0cpartiflow.v1\x1a\x1fgoogle/protobuf/timestamp.proto\"\xa5\x03\n\x03Job\x12\n\n\x02id\x18\x01 \x01(\t\x12%\n\x05state\x18\x02 \x01(\x0e\x32\x16.partiflow.v1.JobState\x12\x10\n\x08progress\x18\x03 \x01(\x01\x12\r\n\x05\x65rror\x18\x04 \x01(\t\x12\x30\n\x0csubmitted_at\x18\x05 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12.\n\nstarted_at\x18\x06 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12/\n\x0b\x66inished_at\x18\x07 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12\x12\n\nscene_name\x18\x08 \x01(\t\x12\x0e\n\x06solver\x18\t \x01(\t\x12\x0e\n\x06\x66rames\x18\n \x01(\x04\x12\r\n\x05steps\x18\x0b \x01(\x04\x12\x10\n\x08sim_time\x18\x0c \x01(\x01\x12\x10\n\x08\x65nd_time\x18\r \x01(\x01\x12\x10\n\x08\x61ttempts\x18\x0e \x01(\r\x12\x14\n\x0cresult_bytes\x18\x0f \x01(\x04\x12(\n\x08\x65stimate\x18\x10 \x01(\x0b\x32\x16.partiflow.v1.Estimate\"q\n\x08\x45stimate\x12\x11\n\tparticles\x18\x01 \x01(\x04\x12\x12\n\x05steps\x18\x02 \x01(\x04H\x00\x88\x01\x01\x12\x13\n\x06wall_s\x18\x03 \x01(\x01H\x01\x88\x01\x01\x12\x14\n\x0cmemory_bytes\x18\x04 \x01(\x04\x42\x08\n\x06_stepsB\t\n\x07_wall_s\"&\n\x10SubmitJobRequest\x12\x12\n\nscene_toml\x18\x01 \x01(\t\"\x1b\n\rGetJobRequest\x12\n\n\x02id\x18\x01 \x01(\t\"G\n\x0fListJobsRequest\x12%\n\x05state\x18\x01 \x01(\x0e\x32\x16.partiflow.v1.JobState\x12\r\n\x05limit\x18\x02 \x01(\r\"3\n\x10ListJobsResponse\x12\x1f\n\x04jobs\x18\x01 \x03(\x0b\x32\x11.partiflow.v1.Job\"\x1e\n\x10\x43\x61ncelJobRequest\x12\n\n\x02id\x18\x01 \x01(\t\"\x1d\n\x0fWatchJobRequest\x12\n\n\x02id\x18\x01 \x01(\t\"T\n\x08JobEvent\x12(\n\x04kind\x18\x01 \x01(\x0e\x32\x1a.partiflow.v1.JobEventKind\x12\x1e\n\x03job\x18\x02 \x01(\x0b\x32\x11.partiflow.v1.Job\"!\n\x13StreamFramesRequest\x12\n\n\x02id\x18\x01 \x01(\t\"#\n\x15\x44ownloadResultRequest\x12\n\n\x02id\x18\x01 \x01(\t\")\n\tDataChunk\x12\x0e\n\x06offset\x18\x01 \x01(\x04\x12\x0c\n\x04\x64\x61ta\x18\x02 \x01(\x0c*\x9a\x01\n\x08JobState\x12\x19\n\x15JOB_STATE_UNSPECIFIED\x10\x00\x12\x14\n\x10JOB_STATE_QUEUED\x10\x01\x12\x15\n\x11JOB_STATE_RUNNING\x10\x02\x12\x17\n\x13JOB_STATE_SUCCEEDED\x10\x03\x12\x14\n\x10JOB_STATE_FAILED\x10\x04\x12\x17\n\x13JOB_STATE_CANCELLED\x10\x05*\xac\x01\n\x0cJobEventKind\x12\x1e\n\x1aJOB_EVENT_KIND_UNSPECIFIED\x10\x00\x12\x1b\n\x17JOB_EVENT_KIND_SNAPSHOT\x10\x01\x12 \n\x1cJOB_EVENT_KIND_STATE_CHANGED\x10\x02\x12\x1b\n\x17JOB_EVENT_KIND_PROGRESS\x10\x03\x12 \n\x1cJOB_EVENT_KIND_FRAME_WRITTEN\x10\x04\x32\xfd\x03\n\x11SimulationService\x12>\n\tSubmitJob\x12\x1e.partiflow.v1.SubmitJobRequest\x1a\x11.partiflow.v1.Job\x12\x38\n\x06GetJob\x12\x1b.partiflow.v1.GetJobRequest\x1a\x11.partiflow.v1.Job\x12I\n\x08ListJobs\x12\x1d.partiflow.v1.ListJobsRequest\x1a\x1e.partiflow.v1.ListJobsResponse\x12>\n\tCancelJob\x12\x1e.partiflow.v1.CancelJobRequest\x1a\x11.partiflow.v1.Job\x12\x43\n\x08WatchJob\x12\x1d.partiflow.v1.WatchJobRequest\x1a\x16.partiflow.v1.JobEvent0\x01\x12L\n\x0cStreamFrames\x12!.partiflow.v1.StreamFramesRequest\x1a\x17.partiflow.v1.DataChunk0\x01\x12P\n\x0e\x44ownloadResult\x12#.partiflow.v1.DownloadResultRequest\x1a\x17.partiflow.v1.DataChunk0\x01\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'partiflow.v1.simulation_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_JOBSTATE']._serialized_start=922
-  _globals['_JOBSTATE']._serialized_end=1076
-  _globals['_JOBEVENTKIND']._serialized_start=1079
-  _globals['_JOBEVENTKIND']._serialized_end=1251
+  _globals['_JOBSTATE']._serialized_start=1079
+  _globals['_JOBSTATE']._serialized_end=1233
+  _globals['_JOBEVENTKIND']._serialized_start=1236
+  _globals['_JOBEVENTKIND']._serialized_end=1408
   _globals['_JOB']._serialized_start=81
-  _globals['_JOB']._serialized_end=460
-  _globals['_SUBMITJOBREQUEST']._serialized_start=462
-  _globals['_SUBMITJOBREQUEST']._serialized_end=500
-  _globals['_GETJOBREQUEST']._serialized_start=502
-  _globals['_GETJOBREQUEST']._serialized_end=529
-  _globals['_LISTJOBSREQUEST']._serialized_start=531
-  _globals['_LISTJOBSREQUEST']._serialized_end=602
-  _globals['_LISTJOBSRESPONSE']._serialized_start=604
-  _globals['_LISTJOBSRESPONSE']._serialized_end=655
-  _globals['_CANCELJOBREQUEST']._serialized_start=657
-  _globals['_CANCELJOBREQUEST']._serialized_end=687
-  _globals['_WATCHJOBREQUEST']._serialized_start=689
-  _globals['_WATCHJOBREQUEST']._serialized_end=718
-  _globals['_JOBEVENT']._serialized_start=720
-  _globals['_JOBEVENT']._serialized_end=804
-  _globals['_STREAMFRAMESREQUEST']._serialized_start=806
-  _globals['_STREAMFRAMESREQUEST']._serialized_end=839
-  _globals['_DOWNLOADRESULTREQUEST']._serialized_start=841
-  _globals['_DOWNLOADRESULTREQUEST']._serialized_end=876
-  _globals['_DATACHUNK']._serialized_start=878
-  _globals['_DATACHUNK']._serialized_end=919
-  _globals['_SIMULATIONSERVICE']._serialized_start=1254
-  _globals['_SIMULATIONSERVICE']._serialized_end=1763
+  _globals['_JOB']._serialized_end=502
+  _globals['_ESTIMATE']._serialized_start=504
+  _globals['_ESTIMATE']._serialized_end=617
+  _globals['_SUBMITJOBREQUEST']._serialized_start=619
+  _globals['_SUBMITJOBREQUEST']._serialized_end=657
+  _globals['_GETJOBREQUEST']._serialized_start=659
+  _globals['_GETJOBREQUEST']._serialized_end=686
+  _globals['_LISTJOBSREQUEST']._serialized_start=688
+  _globals['_LISTJOBSREQUEST']._serialized_end=759
+  _globals['_LISTJOBSRESPONSE']._serialized_start=761
+  _globals['_LISTJOBSRESPONSE']._serialized_end=812
+  _globals['_CANCELJOBREQUEST']._serialized_start=814
+  _globals['_CANCELJOBREQUEST']._serialized_end=844
+  _globals['_WATCHJOBREQUEST']._serialized_start=846
+  _globals['_WATCHJOBREQUEST']._serialized_end=875
+  _globals['_JOBEVENT']._serialized_start=877
+  _globals['_JOBEVENT']._serialized_end=961
+  _globals['_STREAMFRAMESREQUEST']._serialized_start=963
+  _globals['_STREAMFRAMESREQUEST']._serialized_end=996
+  _globals['_DOWNLOADRESULTREQUEST']._serialized_start=998
+  _globals['_DOWNLOADRESULTREQUEST']._serialized_end=1033
+  _globals['_DATACHUNK']._serialized_start=1035
+  _globals['_DATACHUNK']._serialized_end=1076
+  _globals['_SIMULATIONSERVICE']._serialized_start=1411
+  _globals['_SIMULATIONSERVICE']._serialized_end=1920
 # @@protoc_insertion_point(module_scope)

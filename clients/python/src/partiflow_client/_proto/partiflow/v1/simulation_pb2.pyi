@@ -39,7 +39,7 @@ JOB_EVENT_KIND_PROGRESS: JobEventKind
 JOB_EVENT_KIND_FRAME_WRITTEN: JobEventKind
 
 class Job(_message.Message):
-    __slots__ = ("id", "state", "progress", "error", "submitted_at", "started_at", "finished_at", "scene_name", "solver", "frames", "steps", "sim_time", "end_time", "attempts", "result_bytes")
+    __slots__ = ("id", "state", "progress", "error", "submitted_at", "started_at", "finished_at", "scene_name", "solver", "frames", "steps", "sim_time", "end_time", "attempts", "result_bytes", "estimate")
     ID_FIELD_NUMBER: _ClassVar[int]
     STATE_FIELD_NUMBER: _ClassVar[int]
     PROGRESS_FIELD_NUMBER: _ClassVar[int]
@@ -55,6 +55,7 @@ class Job(_message.Message):
     END_TIME_FIELD_NUMBER: _ClassVar[int]
     ATTEMPTS_FIELD_NUMBER: _ClassVar[int]
     RESULT_BYTES_FIELD_NUMBER: _ClassVar[int]
+    ESTIMATE_FIELD_NUMBER: _ClassVar[int]
     id: str
     state: JobState
     progress: float
@@ -70,7 +71,20 @@ class Job(_message.Message):
     end_time: float
     attempts: int
     result_bytes: int
-    def __init__(self, id: _Optional[str] = ..., state: _Optional[_Union[JobState, str]] = ..., progress: _Optional[float] = ..., error: _Optional[str] = ..., submitted_at: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., started_at: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., finished_at: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., scene_name: _Optional[str] = ..., solver: _Optional[str] = ..., frames: _Optional[int] = ..., steps: _Optional[int] = ..., sim_time: _Optional[float] = ..., end_time: _Optional[float] = ..., attempts: _Optional[int] = ..., result_bytes: _Optional[int] = ...) -> None: ...
+    estimate: Estimate
+    def __init__(self, id: _Optional[str] = ..., state: _Optional[_Union[JobState, str]] = ..., progress: _Optional[float] = ..., error: _Optional[str] = ..., submitted_at: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., started_at: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., finished_at: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ..., scene_name: _Optional[str] = ..., solver: _Optional[str] = ..., frames: _Optional[int] = ..., steps: _Optional[int] = ..., sim_time: _Optional[float] = ..., end_time: _Optional[float] = ..., attempts: _Optional[int] = ..., result_bytes: _Optional[int] = ..., estimate: _Optional[_Union[Estimate, _Mapping]] = ...) -> None: ...
+
+class Estimate(_message.Message):
+    __slots__ = ("particles", "steps", "wall_s", "memory_bytes")
+    PARTICLES_FIELD_NUMBER: _ClassVar[int]
+    STEPS_FIELD_NUMBER: _ClassVar[int]
+    WALL_S_FIELD_NUMBER: _ClassVar[int]
+    MEMORY_BYTES_FIELD_NUMBER: _ClassVar[int]
+    particles: int
+    steps: int
+    wall_s: float
+    memory_bytes: int
+    def __init__(self, particles: _Optional[int] = ..., steps: _Optional[int] = ..., wall_s: _Optional[float] = ..., memory_bytes: _Optional[int] = ...) -> None: ...
 
 class SubmitJobRequest(_message.Message):
     __slots__ = ("scene_toml",)

@@ -76,7 +76,8 @@ class SimulationServiceServicer:
 
     def SubmitJob(self, request, context):
         """Validates the scene and queues a job for it. Bad scenes answer
-        INVALID_ARGUMENT with one line per offending key, each naming its path.
+        INVALID_ARGUMENT with one line per offending key, each naming its path;
+        scenes whose estimate exceeds the server's limits RESOURCE_EXHAUSTED.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
