@@ -10,10 +10,12 @@
 //! - [`output`]: MCAP logs of particle frames and diagnostics.
 //! - [`jobs`]: job store, queue and worker pool.
 //! - [`api`]: the gRPC service and the HTTP dashboard.
+//! - [`bench`]: speed against accuracy, and stability maps.
 //! - [`proto`]: generated API and schema types.
 #![deny(missing_docs)]
 
 pub mod api;
+pub mod bench;
 pub mod core;
 pub mod jobs;
 pub mod output;

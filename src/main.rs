@@ -68,6 +68,11 @@ enum Command {
         #[arg(long)]
         show: Option<String>,
     },
+    /// Speed against accuracy, and stability maps, of every method.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
     /// Submit a scene to a server.
     Submit {
         /// The scene file.
@@ -81,6 +86,28 @@ enum Command {
         /// Download the result to this file (implies --wait).
         #[arg(long)]
         out: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Sweep resolutions on every reference problem; time and measure each run.
+    Accuracy {
+        /// The small sweep (what CI runs; a few minutes on 2 cores).
+        #[arg(long)]
+        quick: bool,
+        /// Directory of results.csv, results.json and the charts.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Sweep the knob that breaks each method; classify each run.
+    Stability {
+        /// The small sweep (what CI runs).
+        #[arg(long)]
+        quick: bool,
+        /// Directory of stability.csv and the stability maps.
+        #[arg(long)]
+        out: PathBuf,
     },
 }
 
@@ -132,6 +159,7 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
         Command::Run { scene, out } => run(&scene, &out),
         Command::Validate { scene } => validate(&scene),
         Command::Scenes { show } => scenes(show.as_deref()),
+        Command::Bench { what } => bench(what),
         Command::Submit {
             scene,
             server,
@@ -294,17 +322,23 @@ fn validate(scene_path: &Path) -> Result<ExitCode> {
     let text = read_scene(scene_path)?;
     match jobs::validate(&text) {
         Ok((scene, configured)) => {
-            let estimate = configured.estimate();
+            let cost = partiflow::solvers::cost(&scene, configured.as_ref());
             println!("{}: valid", scene_path.display());
             println!("  name       {}", scene.name);
             println!("  solver     {} / {}", scene.solver, scene.preset);
-            println!("  particles  {}", estimate.particles);
-            println!("  state      {:.1} MB", estimate.state_bytes as f64 / 1e6);
+            println!("  particles  {}", cost.particles);
             println!(
                 "  end        {} ({} frames)",
                 scene.time.end,
                 scene.frame_times().len()
             );
+            match (cost.steps, cost.wall_s) {
+                (Some(steps), Some(wall)) => {
+                    println!("  steps      ~{steps} (~{wall:.1} s on this machine)")
+                }
+                _ => println!("  steps      set by the solver as it runs"),
+            }
+            println!("  memory     ~{:.1} MB", cost.memory_bytes as f64 / 1e6);
             println!("  fields     x, y, z, {}", configured.fields().join(", "));
             Ok(ExitCode::SUCCESS)
         }
@@ -345,6 +379,60 @@ fn scenes(show: Option<&str>) -> Result<ExitCode> {
         println!("  {name:<16} {title}");
     }
     Ok(ExitCode::SUCCESS)
+}
+
+fn bench(what: BenchCommand) -> Result<ExitCode> {
+    use partiflow::bench;
+    match what {
+        BenchCommand::Accuracy { quick, out } => {
+            eprintln!(
+                "{:<16} {:<8} {:<10} {:>10} {:>9} {:>8} {:>10}",
+                "case", "solver", "method", "value", "particles", "wall_s", "error"
+            );
+            let (rows, fits) = bench::accuracy(quick, &mut |r| {
+                eprintln!(
+                    "{:<16} {:<8} {:<10} {:>10.3e} {:>9} {:>8.3} {:>10.3e}",
+                    r.case, r.solver, r.method, r.h, r.n_particles, r.wall_s, r.error
+                )
+            })?;
+            bench::write_accuracy(&out, &rows, &fits)?;
+            let mut all_ok = true;
+            for f in &fits {
+                let verdict = if f.ok() { "ok" } else { "OUT OF RANGE" };
+                all_ok &= f.ok();
+                match f.expected {
+                    Some((lo, hi)) => println!(
+                        "{} {}: order {:.2} (expected {lo}..{hi}) {verdict}",
+                        f.case, f.method, f.order
+                    ),
+                    None => println!("{} {}: order {:.2}", f.case, f.method, f.order),
+                }
+            }
+            println!("results in {}", out.display());
+            Ok(if all_ok {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::FAILURE
+            })
+        }
+        BenchCommand::Stability { quick, out } => {
+            let rows = bench::stability(quick, &mut |r| {
+                eprintln!(
+                    "{:<8} {:<8} {}={:<8.3e} h={:<8.3e} {:<10} {}",
+                    r.solver,
+                    r.method,
+                    r.knob,
+                    r.value,
+                    r.h,
+                    r.class.as_str(),
+                    r.failure
+                )
+            })?;
+            bench::write_stability(&out, &rows)?;
+            println!("results in {}", out.display());
+            Ok(ExitCode::SUCCESS)
+        }
+    }
 }
 
 fn state_name(state: i32) -> &'static str {

@@ -4,6 +4,8 @@
 /// Shared harness: starting servers, scenes, plain HTTP.
 mod harness;
 
+/// `partiflow bench`: accuracy sweeps, orders, stability classes.
+mod bench;
 /// The dashboard, JSON routes, health, metrics, reflection.
 mod http;
 /// The job path: submit, stream, download, decode; cancel; bad input.

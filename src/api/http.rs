@@ -22,6 +22,8 @@ pub fn router(jobs: Arc<Jobs>) -> Router {
         .route("/api/jobs/{id}", get(get_job))
         .route("/api/jobs/{id}/frames", get(job_frames))
         .route("/api/jobs/{id}/result.mcap", get(result))
+        .route("/bench", get(bench_page))
+        .route("/bench/{file}", get(bench_file))
         .route("/healthz", get(|| async { "ok\n" }))
         .route("/metrics", get(metrics))
         .with_state(jobs)
@@ -198,6 +200,77 @@ async fn result(
         .into_response())
 }
 
+/// The charts of the latest `partiflow bench` run written to `DATA_DIR/bench`.
+async fn bench_page(State(jobs): State<Arc<Jobs>>) -> Html<String> {
+    let dir = jobs.data_dir().join("bench");
+    let mut charts: Vec<String> = std::fs::read_dir(&dir)
+        .map(|entries| {
+            entries
+                .filter_map(|e| e.ok()?.file_name().into_string().ok())
+                .filter(|n| n.ends_with(".svg"))
+                .collect()
+        })
+        .unwrap_or_default();
+    charts.sort();
+    let mut b = String::from(
+        "<p><a href=\"/\">&larr; all jobs</a></p><h1>Speed against accuracy, and stability</h1>",
+    );
+    if charts.is_empty() {
+        let _ = write!(
+            b,
+            "<p>No results yet. Run <code>partiflow bench accuracy --out {0}</code> and \
+             <code>partiflow bench stability --out {0}</code>.</p>",
+            esc(&dir.display().to_string())
+        );
+    }
+    for c in &charts {
+        let _ = write!(
+            b,
+            "<img src=\"/bench/{0}\" alt=\"{0}\" style=\"max-width:48%;margin:4px\">",
+            esc(c)
+        );
+    }
+    for data in ["results.csv", "stability.csv"] {
+        if dir.join(data).exists() {
+            let _ = write!(b, "<p><a href=\"/bench/{data}\">{data}</a></p>");
+        }
+    }
+    page("partiflow bench", false, &b)
+}
+
+/// A file of the bench directory (charts and tables only, no paths).
+async fn bench_file(
+    State(jobs): State<Arc<Jobs>>,
+    Path(file): Path<String>,
+) -> Result<Response, HttpError> {
+    let kind = match file.rsplit_once('.').map(|(_, ext)| ext) {
+        Some("svg") => "image/svg+xml",
+        Some("png") => "image/png",
+        Some("csv") => "text/csv",
+        Some("json") => "application/json",
+        _ => {
+            return Err(HttpError(
+                StatusCode::NOT_FOUND,
+                format!("no bench file {file}"),
+            ))
+        }
+    };
+    if !file
+        .chars()
+        .all(|c| c.is_ascii_alphanumeric() || "._-".contains(c))
+        || file.starts_with('.')
+    {
+        return Err(HttpError(
+            StatusCode::NOT_FOUND,
+            format!("no bench file {file}"),
+        ));
+    }
+    let bytes = tokio::fs::read(jobs.data_dir().join("bench").join(&file))
+        .await
+        .map_err(|_| HttpError(StatusCode::NOT_FOUND, format!("no bench file {file}")))?;
+    Ok(([(header::CONTENT_TYPE, kind)], bytes).into_response())
+}
+
 async fn metrics(State(jobs): State<Arc<Jobs>>) -> Result<Response, HttpError> {
     let counts = {
         let jobs = jobs.clone();
@@ -233,7 +306,7 @@ async fn metrics(State(jobs): State<Arc<Jobs>>) -> Result<Response, HttpError> {
 }
 
 /// Escapes text for HTML.
-fn esc(s: &str) -> String {
+pub(crate) fn esc(s: &str) -> String {
     let mut out = String::with_capacity(s.len());
     for c in s.chars() {
         match c {
@@ -252,7 +325,7 @@ const STYLE: &str = "<style>body{font-family:system-ui,sans-serif;margin:2em;col
 table{border-collapse:collapse;font-size:14px}td,th{padding:4px 10px;border-bottom:1px solid #ddd;text-align:left}\
 th{background:#f4f4f4}.bar{width:120px;height:10px;background:#eee;display:inline-block}\
 .bar i{display:block;height:10px;background:#3a7}.failed{color:#b22}.succeeded{color:#272}\
-.running{color:#16a}.cancelled{color:#888}pre{background:#f7f7f7;padding:1em}</style>";
+.running{color:#16a}.charts svg{margin:4px;border:1px solid #eee}.cancelled{color:#888}pre{background:#f7f7f7;padding:1em}</style>";
 
 fn page(title: &str, refresh: bool, body: &str) -> Html<String> {
     let meta = if refresh {
@@ -278,7 +351,7 @@ async fn dashboard(State(jobs): State<Arc<Jobs>>) -> Result<Html<String>, HttpEr
     let mut b = String::from("<h1>partiflow</h1>");
     let _ = write!(
         b,
-        "<p>{} jobs shown &middot; {} running on {} workers &middot; <a href=\"/metrics\">metrics</a></p>",
+        "<p>{} jobs shown &middot; {} running on {} workers &middot; <a href=\"/bench\">speed and accuracy</a> &middot; <a href=\"/metrics\">metrics</a></p>",
         list.len(),
         jobs.running(),
         jobs.workers()
@@ -410,7 +483,9 @@ async fn job_page(
             job.result_bytes
         );
     }
-    b.push_str("<h2>Diagnostics</h2>");
+    b.push_str("<h2>Diagnostics</h2><div class=\"charts\">");
+    b.push_str(&super::svg::diagnostics_charts(&rows));
+    b.push_str("</div>");
     b.push_str(&diagnostics_table(&rows));
     let _ = write!(b, "<h2>Scene</h2><pre>{}</pre>", esc(&job.scene_toml));
     Ok(page(&job.scene_name, !job.state.is_terminal(), &b))

@@ -4,6 +4,7 @@
 //! store calls on blocking threads.
 pub mod grpc;
 pub mod http;
+mod svg;
 
 use std::future::Future;
 use std::net::SocketAddr;

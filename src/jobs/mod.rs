@@ -141,6 +141,7 @@ pub fn physical_memory() -> Option<u64> {
 /// The job service: shared by the API handlers and the workers.
 pub struct Jobs {
     store: Arc<dyn JobStore>,
+    data_dir: PathBuf,
     results: PathBuf,
     events: broadcast::Sender<JobEvent>,
     live: Mutex<HashMap<String, Live>>,
@@ -189,6 +190,7 @@ impl Jobs {
         let (events, _) = broadcast::channel(1024);
         Ok(Arc::new(Jobs {
             store,
+            data_dir: config.data_dir.clone(),
             results,
             events,
             live: Mutex::new(HashMap::new()),
@@ -219,6 +221,11 @@ impl Jobs {
     /// Jobs running now.
     pub fn running(&self) -> usize {
         self.live.lock().unwrap_or_else(|e| e.into_inner()).len()
+    }
+
+    /// The data directory.
+    pub fn data_dir(&self) -> &std::path::Path {
+        &self.data_dir
     }
 
     /// Path of a job's result file.

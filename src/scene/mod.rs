@@ -36,7 +36,7 @@ use toml::Table;
 use crate::core::integrators::Integrator;
 
 /// The solvers a scene may name.
-pub const SOLVERS: &[&str] = &["advect2d"];
+pub const SOLVERS: &[&str] = &["advect2d", "vortex2d"];
 
 /// Number type of the particle fields written to the MCAP file.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

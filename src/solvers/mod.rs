@@ -11,6 +11,7 @@
 //! never by panicking.
 pub mod advection;
 pub mod driver;
+pub mod vortex;
 
 use std::fmt;
 
@@ -224,6 +225,7 @@ pub trait Configured: Send {
 pub fn configure(scene: &Scene) -> Result<Box<dyn Configured>, SceneError> {
     match scene.solver.as_str() {
         "advect2d" => advection::configure(scene),
+        "vortex2d" => vortex::configure(scene),
         other => Err(SceneError::one(
             "solver",
             format!("unknown solver \"{other}\""),

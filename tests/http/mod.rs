@@ -52,6 +52,24 @@ async fn dashboard_json_health_and_metrics() {
     assert_eq!(frames.as_array().unwrap().len(), 6);
     assert!(frames[5]["error_l2"].as_f64().unwrap() < 1e-5);
 
+    // The bench page: empty, then with the charts of a run.
+    let (status, _, body) = http_get(server.http, "/bench");
+    assert_eq!(status, 200);
+    assert!(String::from_utf8(body).unwrap().contains("No results yet"));
+    let (rows, fits) = partiflow::bench::accuracy(true, &mut |_| {}).unwrap();
+    partiflow::bench::write_accuracy(&dir.path().join("bench"), &rows, &fits).unwrap();
+    let (_, _, body) = http_get(server.http, "/bench");
+    let html = String::from_utf8(body).unwrap();
+    assert!(
+        html.contains("<img src=\"/bench/single_vortex_convergence.svg\""),
+        "{html}"
+    );
+    let (status, head, body) = http_get(server.http, "/bench/single_vortex_convergence.svg");
+    assert_eq!(status, 200);
+    assert!(head.contains("image/svg+xml") && body.starts_with(b"<svg"));
+    let (status, _, _) = http_get(server.http, "/bench/..%2Fjobs.sqlite");
+    assert_eq!(status, 404);
+
     let (status, _, _) = http_get(server.http, "/api/jobs/nope");
     assert_eq!(status, 404);
     let (status, _, _) = http_get(server.http, "/api/jobs/nope/result.mcap");

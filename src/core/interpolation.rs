@@ -1,0 +1,1268 @@
+//! Particle-to-mesh (P2M) and mesh-to-particle (M2P) interpolation with the
+//! M4' kernel in 1D, 2D and 3D (tensor products), on periodic or free grids.
+//!
+//! Cost: 4 nodes per particle in 1D, 16 in 2D, 64 in 3D, for each of P2M and
+//! M2P (one fused multiply-add per node and field).
+//!
+//! # Race-free parallel P2M
+//!
+//! The scatter `grid[node] += q_p W(x_node - x_p)` has write conflicts between
+//! particles that share nodes. Instead of atomics or locks we:
+//!
+//! 1. counting-sort the particles by *strip* (blocks of `S >= 4` consecutive
+//!    rows of the slowest axis: y in 2D, z in 3D, x in 1D);
+//! 2. let every strip scatter into its own private tile covering its rows plus
+//!    the 3 halo rows the M4' stencil reaches (`S + 3` rows, and 3 halo
+//!    columns, so the hot loop has no wrap-around or bounds logic); strips are
+//!    processed in parallel and nothing is shared;
+//! 3. reduce: each output row (processed in parallel) gathers the tile rows
+//!    that map onto it, folding halos periodically or dropping them for free
+//!    grids.
+//!
+//! The result is deterministic (independent of the thread count: the strip
+//! layout depends only on the grid size and sums are taken in a fixed order).
+//! Tiles, keys and permutation live in [`P2m`] and are reused between calls,
+//! so the hot loops allocate nothing once buffers have grown.
+//!
+//! # Boundaries
+//!
+//! * [`Boundary::Periodic`]: positions are wrapped into the box
+//!   `[x0, x0 + n h)` and node indices wrap.
+//! * [`Boundary::Free`]: the grid is a window of an unbounded lattice; nodes
+//!   outside it are dropped by P2M and read as zero by M2P. The vortex solver
+//!   builds its free grids with a margin (see
+//!   [`crate::core::grid::GridSpec2::covering`]) so nothing is dropped; P2M
+//!   reports how many particles were not deposited entirely.
+
+use crate::core::grid::{min_max_finite, GridSpec1, GridSpec2, GridSpec3};
+use crate::core::m4;
+use crate::core::parallel::for_each_block;
+use rayon::prelude::*;
+
+/// Boundary treatment of a grid.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Boundary {
+    /// Periodic box of `n` nodes per axis (node `n` is node `0`).
+    Periodic,
+    /// Window of an unbounded lattice; field is zero outside.
+    Free,
+}
+
+/// Grid coordinates beyond this magnitude are treated as far outside the
+/// grid (keeps the integer stencil arithmetic from overflowing).
+const FAR: f64 = 1e15;
+
+/// `|s| < FAR` (false for NaN).
+#[inline(always)]
+fn within(s: f64) -> bool {
+    s.abs() < FAR
+}
+
+/// Particles per parallel work unit in M2P.
+const M2P_BLOCK: usize = 2048;
+
+/// One grid axis as seen by the interpolation kernels.
+#[derive(Clone, Copy, Debug)]
+struct Axis {
+    x0: f64,
+    inv_h: f64,
+    n: usize,
+    periodic: bool,
+}
+
+impl Axis {
+    fn new(x0: f64, h: f64, n: usize, bc: Boundary) -> Self {
+        let periodic = bc == Boundary::Periodic;
+        assert!(
+            !periodic || n >= 4,
+            "periodic M4' interpolation needs >= 4 nodes per axis"
+        );
+        Self {
+            x0,
+            inv_h: 1.0 / h,
+            n,
+            periodic,
+        }
+    }
+
+    /// Grid coordinate of `x` (cells from node 0), wrapped into `[0, n)` for
+    /// periodic axes. Non-finite input stays non-finite; on periodic axes
+    /// coordinates beyond `FAR` cells (corrupt positions) become NaN.
+    #[inline(always)]
+    fn coord(&self, x: f64) -> f64 {
+        let s = (x - self.x0) * self.inv_h;
+        if self.periodic {
+            if !within(s) {
+                // Cannot be wrapped accurately: treat as corrupt.
+                return f64::NAN;
+            }
+            let nf = self.n as f64;
+            let mut w = s - nf * m4::floor_i64(s / nf) as f64;
+            if w >= nf {
+                w -= nf;
+            }
+            if w < 0.0 {
+                w = 0.0;
+            }
+            w
+        } else {
+            s
+        }
+    }
+
+    /// `floor(s)` if the particle can be deposited on this axis (finite and,
+    /// for free grids, inside `[0, n)`), and whether its whole stencil
+    /// `floor(s)-1 ..= floor(s)+2` lies inside the grid.
+    #[inline(always)]
+    fn cell(&self, s: f64) -> Option<(usize, bool)> {
+        // Reject NaN/inf and values whose floor would not fit an i64.
+        if !within(s) {
+            return None;
+        }
+        let f = m4::floor_i64(s);
+        if self.periodic {
+            return Some((f as usize, true));
+        }
+        if f < 0 || f >= self.n as i64 {
+            return None;
+        }
+        let i = f as usize;
+        Some((i, i >= 1 && i + 2 < self.n))
+    }
+
+    /// Node indices and weights of the M2P stencil of coordinate `s`; for free
+    /// grids, nodes outside the grid get weight 0 (and a dummy index 0).
+    #[inline(always)]
+    fn gather_stencil(&self, s: f64) -> ([usize; 4], [f64; 4]) {
+        let (i0, mut w) = m4::stencil(s);
+        let n = self.n as i64;
+        let mut idx = [0usize; 4];
+        for a in 0..4 {
+            let mut i = i0 + a as i64;
+            if self.periodic {
+                if i < 0 {
+                    i += n;
+                } else if i >= n {
+                    i -= n;
+                }
+                idx[a] = i as usize;
+            } else if i >= 0 && i < n {
+                idx[a] = i as usize;
+            } else {
+                w[a] = 0.0;
+            }
+        }
+        (idx, w)
+    }
+
+    /// Output node of unwrapped index `u` (`-1 ..= n + 1`), if any.
+    #[inline(always)]
+    fn fold(&self, u: i64) -> Option<usize> {
+        let n = self.n as i64;
+        if u >= 0 && u < n {
+            Some(u as usize)
+        } else if self.periodic {
+            Some(u.rem_euclid(n) as usize)
+        } else {
+            None
+        }
+    }
+}
+
+/// Strip layout along the slowest axis.
+#[derive(Clone, Copy, Debug)]
+struct Strips {
+    /// Rows per strip (>= 4, so a row meets at most two tiles).
+    rows: usize,
+    count: usize,
+}
+
+impl Strips {
+    fn new(n_slow: usize) -> Self {
+        let rows = n_slow.div_ceil(16).max(4);
+        Self {
+            rows,
+            count: n_slow.div_ceil(rows).max(1),
+        }
+    }
+}
+
+/// Particles per chunk of the banded scatter (fixed, so results do not
+/// depend on the thread count).
+const BAND_CHUNK: usize = 1 << 14;
+
+/// Rows of the slow axis reached by one chunk of particles.
+#[derive(Clone, Copy, Debug, Default)]
+struct Band {
+    /// `floor` of the smallest slow-axis coordinate; tile row 0 is the
+    /// unwrapped grid row `first - 1`.
+    first: usize,
+    /// Tile rows (`floor(max) - floor(min) + 4`).
+    rows: usize,
+    /// Offset of the tile, in rows, in the tile buffer.
+    offset: usize,
+    /// All particles finite and (free grids) entirely inside.
+    ok: bool,
+}
+
+impl Band {
+    fn of_chunk(geom: &[(&[f64], Axis)], range: std::ops::Range<usize>) -> Self {
+        let mut band = Band {
+            ok: true,
+            ..Band::default()
+        };
+        for (d, (pos, ax)) in geom.iter().enumerate() {
+            let (lo, hi, finite) = min_max_finite(&pos[range.clone()]);
+            if !finite {
+                band.ok = false;
+                return band;
+            }
+            let (slo, shi) = ((lo - ax.x0) * ax.inv_h, (hi - ax.x0) * ax.inv_h);
+            if !(within(slo) && within(shi)) {
+                band.ok = false;
+                return band;
+            }
+            let (flo, fhi) = (m4::floor_i64(slo), m4::floor_i64(shi));
+            let slow = d + 1 == geom.len();
+            if ax.periodic {
+                if slow {
+                    let nf = ax.n as i64;
+                    // Same period for the whole chunk: wrapping is a shift.
+                    let (plo, phi) = (flo.div_euclid(nf), fhi.div_euclid(nf));
+                    // Away from the seam, s - plo n is computed exactly by
+                    // `Axis::coord`, so its floor is flo - plo n.
+                    let shift = plo * nf;
+                    if plo == phi && flo - shift >= 1 && fhi - shift + 2 <= nf {
+                        band.first = (flo - shift) as usize;
+                        band.rows = (fhi - flo) as usize + 4;
+                    } else {
+                        band.first = 0;
+                        band.rows = ax.n + 3;
+                    }
+                }
+            } else {
+                if flo < 1 || fhi + 2 >= ax.n as i64 {
+                    band.ok = false;
+                    return band;
+                }
+                if slow {
+                    band.first = flo as usize;
+                    band.rows = (fhi - flo) as usize + 4;
+                }
+            }
+        }
+        band
+    }
+}
+
+/// Runs `f(c, tile_c)` for chunks `c0..c1` in parallel on their disjoint
+/// tiles (`bands[c].rows * plane` values each), splitting recursively.
+fn deposit_bands(
+    bands: &[Band],
+    c0: usize,
+    c1: usize,
+    tiles: &mut [f64],
+    plane: usize,
+    f: &(impl Fn(usize, &mut [f64]) + Sync),
+) {
+    if c1 - c0 == 1 {
+        f(c0, tiles);
+        return;
+    }
+    if c1 == c0 {
+        return;
+    }
+    let mid = (c0 + c1) / 2;
+    let split = (bands[mid].offset - bands[c0].offset) * plane;
+    let (a, b) = tiles.split_at_mut(split);
+    rayon::join(
+        || deposit_bands(bands, c0, mid, a, plane, f),
+        || deposit_bands(bands, mid, c1, b, plane, f),
+    );
+}
+
+/// Scratch state of the parallel, race-free P2M (see the module docs).
+/// Reuse one instance between calls: nothing is allocated once the buffers
+/// have reached the largest size seen.
+#[derive(Debug, Default)]
+pub struct P2m {
+    /// Strip of each particle (`u32::MAX`: not deposited).
+    keys: Vec<u32>,
+    /// Particle indices sorted (stably) by strip.
+    order: Vec<u32>,
+    /// `order[starts[k]..starts[k + 1]]` are the particles of strip `k`.
+    starts: Vec<usize>,
+    /// Running insertion cursors of the counting sort.
+    cursors: Vec<usize>,
+    /// Private tiles (one per strip or per band).
+    tiles: Vec<f64>,
+    /// Row bands of the particle chunks (banded scatter).
+    bands: Vec<Band>,
+    /// Always use the sorted path (tests).
+    sorted_only: bool,
+}
+
+impl P2m {
+    /// Empty scratch; buffers grow on first use and are reused.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// P2M driver: tries the sort-free *banded* scatter and falls back to
+    /// the strip-sorted one ([`P2m::scatter_sorted`]).
+    ///
+    /// Banded scatter: particles are cut into fixed chunks of consecutive
+    /// indices; each chunk gets a private tile spanning the rows its
+    /// particles reach. Particles produced by remeshing come in lattice order
+    /// and move little per step, so a chunk covers a narrow band of rows and
+    /// the tiles together are barely larger than the grid; no sort is
+    /// needed. Chunks whose particles are non-finite or not entirely inside a
+    /// free grid, or scrambled particle orders (tiles much larger than the
+    /// grid), use the sorted path. `geom` lists `(positions, axis)` per
+    /// dimension, slowest axis last.
+    #[allow(clippy::too_many_arguments)]
+    fn scatter<C, D, Fo>(
+        &mut self,
+        n_particles: usize,
+        geom: &[(&[f64], Axis)],
+        plane: usize,
+        out_plane: usize,
+        out: &mut [f64],
+        cell: C,
+        deposit: D,
+        fold: Fo,
+    ) -> usize
+    where
+        C: Fn(usize) -> Option<(usize, bool)> + Sync,
+        D: Fn(&mut [f64], usize, usize) + Sync,
+        Fo: Fn(&[f64], &mut [f64]) + Sync,
+    {
+        let slow = geom[geom.len() - 1].1;
+        assert_eq!(out.len(), out_plane * slow.n, "P2M output has wrong size");
+        let nch = n_particles.div_ceil(BAND_CHUNK);
+        self.bands.clear();
+        self.bands.resize(nch, Band::default());
+        self.bands.par_iter_mut().enumerate().for_each(|(c, b)| {
+            let range = c * BAND_CHUNK..((c + 1) * BAND_CHUNK).min(n_particles);
+            *b = Band::of_chunk(geom, range);
+        });
+        let mut total = 0usize;
+        let mut ok = true;
+        for b in self.bands.iter_mut() {
+            ok &= b.ok;
+            b.offset = total;
+            total += b.rows;
+        }
+        if !ok || self.sorted_only || total > 3 * slow.n + 8 * nch {
+            return self.scatter_sorted(
+                n_particles,
+                slow,
+                plane,
+                out_plane,
+                out,
+                cell,
+                deposit,
+                fold,
+            );
+        }
+        self.tiles.resize(total * plane, 0.0);
+        let bands = &self.bands;
+        deposit_bands(bands, 0, nch, &mut self.tiles, plane, &|c, tile| {
+            tile.fill(0.0);
+            let first = bands[c].first;
+            let end = ((c + 1) * BAND_CHUNK).min(n_particles);
+            for p in c * BAND_CHUNK..end {
+                deposit(tile, first, p);
+            }
+        });
+        let tiles = &self.tiles;
+        let n_slow = slow.n as i64;
+        out.par_chunks_mut(out_plane)
+            .enumerate()
+            .for_each(|(r, out_row)| {
+                out_row.fill(0.0);
+                let r = r as i64;
+                let candidates: [i64; 3] = [r, r - n_slow, r + n_slow];
+                let ncand = if slow.periodic { 3 } else { 1 };
+                for b in bands {
+                    // Tile row 0 is the unwrapped row first - 1.
+                    let lo = b.first as i64 - 1;
+                    for &u in &candidates[..ncand] {
+                        let local = u - lo;
+                        if local >= 0 && (local as usize) < b.rows {
+                            let off = (b.offset + local as usize) * plane;
+                            fold(&tiles[off..off + plane], out_row);
+                        }
+                    }
+                }
+            });
+        0
+    }
+
+    /// Generic strip scatter. `cell(p)` gives the slow-axis cell of particle
+    /// `p` (None: not deposited) and whether its whole stencil is inside;
+    /// `deposit(tile, strip_first_row, p)` adds the particle into its tile;
+    /// `fold(tile_plane, out_plane)` adds one padded tile plane into an
+    /// output plane. Returns the number of particles not deposited entirely.
+    #[allow(clippy::too_many_arguments)]
+    fn scatter_sorted<C, D, Fo>(
+        &mut self,
+        n_particles: usize,
+        slow: Axis,
+        plane: usize,
+        out_plane: usize,
+        out: &mut [f64],
+        cell: C,
+        deposit: D,
+        fold: Fo,
+    ) -> usize
+    where
+        C: Fn(usize) -> Option<(usize, bool)> + Sync,
+        D: Fn(&mut [f64], usize, usize) + Sync,
+        Fo: Fn(&[f64], &mut [f64]) + Sync,
+    {
+        assert_eq!(out.len(), out_plane * slow.n, "P2M output has wrong size");
+        assert!(
+            n_particles < u32::MAX as usize,
+            "too many particles for u32 keys"
+        );
+        let strips = Strips::new(slow.n);
+        let s_rows = strips.rows;
+
+        // 1. Strip keys (parallel) and count of incompletely deposited ones.
+        self.keys.resize(n_particles, u32::MAX);
+        let incomplete: usize = self
+            .keys
+            .par_chunks_mut(8192)
+            .enumerate()
+            .map(|(c, ks)| {
+                let mut bad = 0;
+                for (k, key) in ks.iter_mut().enumerate() {
+                    match cell(c * 8192 + k) {
+                        Some((j, inside)) => {
+                            *key = (j / s_rows) as u32;
+                            bad += usize::from(!inside);
+                        }
+                        None => {
+                            *key = u32::MAX;
+                            bad += 1;
+                        }
+                    }
+                }
+                bad
+            })
+            .sum();
+
+        // 2. Stable counting sort by strip (serial, O(N), branch-light).
+        self.starts.clear();
+        self.starts.resize(strips.count + 1, 0);
+        for &k in &self.keys {
+            if k != u32::MAX {
+                self.starts[k as usize + 1] += 1;
+            }
+        }
+        for k in 0..strips.count {
+            self.starts[k + 1] += self.starts[k];
+        }
+        let total = self.starts[strips.count];
+        self.order.resize(total, 0);
+        self.cursors.clear();
+        self.cursors.extend_from_slice(&self.starts[..strips.count]);
+        for (p, &k) in self.keys.iter().enumerate() {
+            if k != u32::MAX {
+                let c = &mut self.cursors[k as usize];
+                self.order[*c] = p as u32;
+                *c += 1;
+            }
+        }
+
+        // 3. Private tiles, in parallel over strips.
+        let tile_len = (s_rows + 3) * plane;
+        self.tiles.resize(strips.count * tile_len, 0.0);
+        let order = &self.order;
+        let starts = &self.starts;
+        self.tiles
+            .par_chunks_mut(tile_len)
+            .enumerate()
+            .for_each(|(k, tile)| {
+                let (a, b) = (starts[k], starts[k + 1]);
+                if a == b {
+                    return;
+                }
+                tile.fill(0.0);
+                let first_row = k * s_rows;
+                for &p in &order[a..b] {
+                    deposit(tile, first_row, p as usize);
+                }
+            });
+
+        // 4. Reduce: every output row gathers the tile rows that map onto it.
+        let tiles = &self.tiles;
+        let n_slow = slow.n as i64;
+        out.par_chunks_mut(out_plane)
+            .enumerate()
+            .for_each(|(r, out_row)| {
+                out_row.fill(0.0);
+                let r = r as i64;
+                let candidates: [i64; 3] = [r, r - n_slow, r + n_slow];
+                let ncand = if slow.periodic { 3 } else { 1 };
+                for &u in &candidates[..ncand] {
+                    // Tile k holds unwrapped rows [kS - 1, kS + S + 2).
+                    let s = s_rows as i64;
+                    let k_hi = (u + 1).div_euclid(s);
+                    for k in [k_hi - 1, k_hi] {
+                        if k < 0 || k >= strips.count as i64 {
+                            continue;
+                        }
+                        let local = u - (k * s - 1);
+                        if local < 0 || local >= s + 3 {
+                            continue;
+                        }
+                        let k = k as usize;
+                        if starts[k] == starts[k + 1] {
+                            continue;
+                        }
+                        let off = k * tile_len + local as usize * plane;
+                        fold(&tiles[off..off + plane], out_row);
+                    }
+                }
+            });
+        incomplete
+    }
+
+    /// 1D P2M: `out[i] = sum_p q_p M4'((x_i - x_p)/h)`. Returns the number of
+    /// particles not deposited entirely: on free grids a particle whose cell
+    /// `floor((x - x0)/h)` lies outside `[0, n)` is dropped and one whose
+    /// stencil only partly overlaps the grid is clipped; non-finite positions
+    /// are dropped on any grid.
+    pub fn p2m_1d(
+        &mut self,
+        grid: &GridSpec1,
+        bc: Boundary,
+        x: &[f64],
+        q: &[f64],
+        out: &mut [f64],
+    ) -> usize {
+        assert_eq!(x.len(), q.len());
+        let ax = Axis::new(grid.x0, grid.h, grid.n, bc);
+        self.scatter(
+            x.len(),
+            &[(x, ax)],
+            1,
+            1,
+            out,
+            |p| ax.cell(ax.coord(x[p])),
+            |tile, first, p| {
+                let (i0, w) = m4::stencil(ax.coord(x[p]));
+                let local = (i0 + 1) as usize - first;
+                let t = &mut tile[local..local + 4];
+                for a in 0..4 {
+                    t[a] += q[p] * w[a];
+                }
+            },
+            |t, o| o[0] += t[0],
+        )
+    }
+
+    /// 2D P2M (16 nodes per particle): `out[i + nx j] = sum_p q_p W_ij(x_p)`
+    /// with `W` the tensor-product M4'. `out` must have `grid.len()` values.
+    /// Returns the number of particles not deposited entirely.
+    pub fn p2m_2d(
+        &mut self,
+        grid: &GridSpec2,
+        bc: Boundary,
+        x: &[f64],
+        y: &[f64],
+        q: &[f64],
+        out: &mut [f64],
+    ) -> usize {
+        self.p2m_2d_scaled(grid, bc, x, y, q, 1.0, out)
+    }
+
+    /// [`P2m::p2m_2d`] multiplied by `scale` (applied in the reduction, so
+    /// turning circulation into vorticity, `scale = 1/h^2`, costs no pass).
+    #[allow(clippy::too_many_arguments)]
+    pub fn p2m_2d_scaled(
+        &mut self,
+        grid: &GridSpec2,
+        bc: Boundary,
+        x: &[f64],
+        y: &[f64],
+        q: &[f64],
+        scale: f64,
+        out: &mut [f64],
+    ) -> usize {
+        assert!(x.len() == y.len() && x.len() == q.len());
+        let ax = Axis::new(grid.x0, grid.h, grid.nx, bc);
+        let ay = Axis::new(grid.y0, grid.h, grid.ny, bc);
+        let pw = grid.nx + 3; // padded row: unwrapped columns -1 ..= nx + 1
+        self.scatter(
+            x.len(),
+            &[(x, ax), (y, ay)],
+            pw,
+            grid.nx,
+            out,
+            |p| {
+                let (_, in_x) = ax.cell(ax.coord(x[p]))?;
+                let (j, in_y) = ay.cell(ay.coord(y[p]))?;
+                Some((j, in_x && in_y))
+            },
+            |tile, first, p| {
+                let (i0, wx) = m4::stencil(ax.coord(x[p]));
+                let (j0, wy) = m4::stencil(ay.coord(y[p]));
+                let col = (i0 + 1) as usize;
+                let row = (j0 + 1) as usize - first;
+                let qp = q[p];
+                for (b, wyb) in wy.iter().enumerate() {
+                    let base = (row + b) * pw + col;
+                    let t = &mut tile[base..base + 4];
+                    let qb = qp * wyb;
+                    for a in 0..4 {
+                        t[a] += qb * wx[a];
+                    }
+                }
+            },
+            |t, o| fold_row(ax, t, o, scale),
+        )
+    }
+
+    /// 3D P2M (64 nodes per particle), `out[i + nx (j + ny k)]`.
+    /// Returns the number of particles not deposited entirely.
+    #[allow(clippy::too_many_arguments)]
+    pub fn p2m_3d(
+        &mut self,
+        grid: &GridSpec3,
+        bc: Boundary,
+        x: &[f64],
+        y: &[f64],
+        z: &[f64],
+        q: &[f64],
+        out: &mut [f64],
+    ) -> usize {
+        assert!(x.len() == y.len() && x.len() == z.len() && x.len() == q.len());
+        let ax = Axis::new(grid.x0, grid.h, grid.nx, bc);
+        let ay = Axis::new(grid.y0, grid.h, grid.ny, bc);
+        let az = Axis::new(grid.z0, grid.h, grid.nz, bc);
+        let pw = grid.nx + 3;
+        let ph = grid.ny + 3;
+        let nx = grid.nx;
+        self.scatter(
+            x.len(),
+            &[(x, ax), (y, ay), (z, az)],
+            pw * ph,
+            grid.nx * grid.ny,
+            out,
+            |p| {
+                let (_, in_x) = ax.cell(ax.coord(x[p]))?;
+                let (_, in_y) = ay.cell(ay.coord(y[p]))?;
+                let (k, in_z) = az.cell(az.coord(z[p]))?;
+                Some((k, in_x && in_y && in_z))
+            },
+            |tile, first, p| {
+                let (i0, wx) = m4::stencil(ax.coord(x[p]));
+                let (j0, wy) = m4::stencil(ay.coord(y[p]));
+                let (k0, wz) = m4::stencil(az.coord(z[p]));
+                let col = (i0 + 1) as usize;
+                let row = (j0 + 1) as usize;
+                let lay = (k0 + 1) as usize - first;
+                let qp = q[p];
+                for (c, wzc) in wz.iter().enumerate() {
+                    for (b, wyb) in wy.iter().enumerate() {
+                        let base = ((lay + c) * ph + row + b) * pw + col;
+                        let t = &mut tile[base..base + 4];
+                        let qb = qp * wzc * wyb;
+                        for a in 0..4 {
+                            t[a] += qb * wx[a];
+                        }
+                    }
+                }
+            },
+            |t, o| {
+                for pj in 0..ph {
+                    if let Some(j) = ay.fold(pj as i64 - 1) {
+                        fold_row(
+                            ax,
+                            &t[pj * pw..(pj + 1) * pw],
+                            &mut o[j * nx..(j + 1) * nx],
+                            1.0,
+                        );
+                    }
+                }
+            },
+        )
+    }
+}
+
+/// Adds a padded tile row (unwrapped columns `-1 ..= n + 1`) into an output
+/// row of `n` nodes, wrapping or dropping the halo.
+#[inline]
+fn fold_row(ax: Axis, t: &[f64], o: &mut [f64], scale: f64) {
+    let n = ax.n;
+    for (oi, ti) in o.iter_mut().zip(&t[1..n + 1]) {
+        *oi += scale * ti;
+    }
+    if ax.periodic {
+        o[n - 1] += scale * t[0];
+        o[0] += scale * t[n + 1];
+        o[1] += scale * t[n + 2];
+    }
+}
+
+/// 1D M2P: `out[p] = sum_i field[i] M4'((x_i - x_p)/h)`; nodes outside a free
+/// grid read as zero; non-finite positions give NaN.
+pub fn m2p_1d(grid: &GridSpec1, bc: Boundary, field: &[f64], x: &[f64], out: &mut [f64]) {
+    assert_eq!(field.len(), grid.n);
+    assert_eq!(x.len(), out.len());
+    let ax = Axis::new(grid.x0, grid.h, grid.n, bc);
+    for_each_block([out], M2P_BLOCK, &|start, [o]| {
+        for (k, ok) in o.iter_mut().enumerate() {
+            let s = ax.coord(x[start + k]);
+            if !s.is_finite() {
+                *ok = f64::NAN;
+                continue;
+            }
+            if !within(s) {
+                *ok = 0.0;
+                continue;
+            }
+            let (ix, wx) = ax.gather_stencil(s);
+            *ok = (0..4).map(|a| wx[a] * field[ix[a]]).sum();
+        }
+    });
+}
+
+/// 2D M2P of `F` fields sharing the same stencil (16 nodes per particle per
+/// field): `outs[f][p] = sum_ij fields[f][i + nx j] W_ij(x_p)`.
+/// Parallel over particle blocks; nothing is allocated.
+pub fn m2p_2d<const F: usize>(
+    grid: &GridSpec2,
+    bc: Boundary,
+    fields: [&[f64]; F],
+    x: &[f64],
+    y: &[f64],
+    outs: [&mut [f64]; F],
+) {
+    assert_eq!(x.len(), y.len());
+    for f in &fields {
+        assert_eq!(f.len(), grid.len(), "M2P field has wrong size");
+    }
+    for o in &outs {
+        assert_eq!(o.len(), x.len(), "M2P output has wrong size");
+    }
+    let ax = Axis::new(grid.x0, grid.h, grid.nx, bc);
+    let ay = Axis::new(grid.y0, grid.h, grid.ny, bc);
+    let (nx, ny) = (grid.nx, grid.ny);
+    for_each_block(outs, M2P_BLOCK, &|start, mut o: [&mut [f64]; F]| {
+        let len = o[0].len();
+        for k in 0..len {
+            let p = start + k;
+            let sx = ax.coord(x[p]);
+            let sy = ay.coord(y[p]);
+            if !(sx.is_finite() && sy.is_finite()) {
+                for of in o.iter_mut() {
+                    of[k] = f64::NAN;
+                }
+                continue;
+            }
+            if !(within(sx) && within(sy)) {
+                // Far outside a free grid: the field is zero there.
+                for of in o.iter_mut() {
+                    of[k] = 0.0;
+                }
+                continue;
+            }
+            let (i0, wx) = m4::stencil(sx);
+            let (j0, wy) = m4::stencil(sy);
+            let mut acc = [0.0f64; F];
+            if i0 >= 0 && j0 >= 0 && i0 + 3 < nx as i64 && j0 + 3 < ny as i64 {
+                // Interior (the common case): 4 contiguous rows of 4 nodes.
+                let base = i0 as usize + nx * j0 as usize;
+                for (f, fld) in fields.iter().enumerate() {
+                    let mut a = 0.0;
+                    for (b, wyb) in wy.iter().enumerate() {
+                        let r = &fld[base + b * nx..base + b * nx + 4];
+                        a += wyb * (wx[0] * r[0] + wx[1] * r[1] + wx[2] * r[2] + wx[3] * r[3]);
+                    }
+                    acc[f] = a;
+                }
+            } else {
+                // Wrapped (periodic) or clipped (free) stencil.
+                let (ix, wx) = ax.gather_stencil(sx);
+                let (iy, wy) = ay.gather_stencil(sy);
+                for b in 0..4 {
+                    let row = iy[b] * nx;
+                    for (f, fld) in fields.iter().enumerate() {
+                        let v = wx[0] * fld[row + ix[0]]
+                            + wx[1] * fld[row + ix[1]]
+                            + wx[2] * fld[row + ix[2]]
+                            + wx[3] * fld[row + ix[3]];
+                        acc[f] += wy[b] * v;
+                    }
+                }
+            }
+            for f in 0..F {
+                o[f][k] = acc[f];
+            }
+        }
+    });
+}
+
+/// 3D M2P of `F` fields (64 nodes per particle per field).
+pub fn m2p_3d<const F: usize>(
+    grid: &GridSpec3,
+    bc: Boundary,
+    fields: [&[f64]; F],
+    pos: [&[f64]; 3],
+    outs: [&mut [f64]; F],
+) {
+    let [x, y, z] = pos;
+    assert!(x.len() == y.len() && x.len() == z.len());
+    for f in &fields {
+        assert_eq!(f.len(), grid.len(), "M2P field has wrong size");
+    }
+    let ax = Axis::new(grid.x0, grid.h, grid.nx, bc);
+    let ay = Axis::new(grid.y0, grid.h, grid.ny, bc);
+    let az = Axis::new(grid.z0, grid.h, grid.nz, bc);
+    let (nx, ny) = (grid.nx, grid.ny);
+    for_each_block(outs, M2P_BLOCK, &|start, mut o: [&mut [f64]; F]| {
+        let len = o[0].len();
+        for k in 0..len {
+            let p = start + k;
+            let (sx, sy, sz) = (ax.coord(x[p]), ay.coord(y[p]), az.coord(z[p]));
+            if !(sx.is_finite() && sy.is_finite() && sz.is_finite()) {
+                for of in o.iter_mut() {
+                    of[k] = f64::NAN;
+                }
+                continue;
+            }
+            if !(within(sx) && within(sy) && within(sz)) {
+                for of in o.iter_mut() {
+                    of[k] = 0.0;
+                }
+                continue;
+            }
+            let (ix, wx) = ax.gather_stencil(sx);
+            let (iy, wy) = ay.gather_stencil(sy);
+            let (iz, wz) = az.gather_stencil(sz);
+            let mut acc = [0.0f64; F];
+            for c in 0..4 {
+                for b in 0..4 {
+                    let w = wz[c] * wy[b];
+                    let row = (iz[c] * ny + iy[b]) * nx;
+                    for f in 0..F {
+                        let fld = fields[f];
+                        let v = wx[0] * fld[row + ix[0]]
+                            + wx[1] * fld[row + ix[1]]
+                            + wx[2] * fld[row + ix[2]]
+                            + wx[3] * fld[row + ix[3]];
+                        acc[f] += w * v;
+                    }
+                }
+            }
+            for f in 0..F {
+                o[f][k] = acc[f];
+            }
+        }
+    });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::rng::SplitMix64;
+
+    fn naive_p2m_2d(g: &GridSpec2, bc: Boundary, x: &[f64], y: &[f64], q: &[f64]) -> Vec<f64> {
+        let mut out = vec![0.0; g.len()];
+        for p in 0..x.len() {
+            for j in 0..g.ny {
+                for i in 0..g.nx {
+                    let (xn, yn) = g.node(i, j);
+                    let mut dx = (x[p] - xn) / g.h;
+                    let mut dy = (y[p] - yn) / g.h;
+                    if bc == Boundary::Periodic {
+                        let (nx, ny) = (g.nx as f64, g.ny as f64);
+                        dx -= nx * (dx / nx).round();
+                        dy -= ny * (dy / ny).round();
+                    }
+                    out[g.index(i, j)] += q[p] * m4::m4(dx) * m4::m4(dy);
+                }
+            }
+        }
+        out
+    }
+
+    fn random_particles(n: usize, lo: f64, hi: f64, seed: u64) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+        let mut r = SplitMix64::new(seed);
+        let x: Vec<f64> = (0..n).map(|_| r.uniform(lo, hi)).collect();
+        let y: Vec<f64> = (0..n).map(|_| r.uniform(lo, hi)).collect();
+        let q: Vec<f64> = (0..n).map(|_| r.uniform(-1.0, 1.0)).collect();
+        (x, y, q)
+    }
+
+    /// Moments sum q, sum q x, sum q y, sum q x^2, sum q xy, sum q y^2.
+    fn moments(x: &[f64], y: &[f64], q: &[f64]) -> [f64; 6] {
+        let mut m = [0.0; 6];
+        for p in 0..x.len() {
+            let (a, b, w) = (x[p], y[p], q[p]);
+            m[0] += w;
+            m[1] += w * a;
+            m[2] += w * b;
+            m[3] += w * a * a;
+            m[4] += w * a * b;
+            m[5] += w * b * b;
+        }
+        m
+    }
+
+    #[test]
+    fn parallel_p2m_equals_naive_free_and_periodic() {
+        // Periodic box, particles anywhere (wrapped), including far outside.
+        let g = GridSpec2::new(-1.0, 0.5, 0.125, 40, 36);
+        let (x, y, q) = random_particles(3000, -6.0, 8.0, 11);
+        let mut p2m = P2m::new();
+        let mut out = vec![0.0; g.len()];
+        let bad = p2m.p2m_2d(&g, Boundary::Periodic, &x, &y, &q, &mut out);
+        assert_eq!(bad, 0);
+        let naive = naive_p2m_2d(&g, Boundary::Periodic, &x, &y, &q);
+        let err = out
+            .iter()
+            .zip(&naive)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(err < 1e-12, "periodic P2M vs naive: {err}");
+
+        // Free grid, particles inside with margin.
+        let (x, y, q) = random_particles(3000, 0.7, 3.5, 12);
+        let bad = p2m.p2m_2d(&g, Boundary::Free, &x, &y, &q, &mut out);
+        assert_eq!(bad, 0, "particles with margin must be deposited entirely");
+        let naive = naive_p2m_2d(&g, Boundary::Free, &x, &y, &q);
+        let err = out
+            .iter()
+            .zip(&naive)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(err < 1e-12, "free P2M vs naive: {err}");
+
+        // Free grid with particles outside: they are counted; particles whose
+        // cell is outside the window are dropped, the others are clipped to
+        // the nodes inside the window.
+        let (x, y, q) = random_particles(500, -2.0, 6.0, 13);
+        let bad = p2m.p2m_2d(&g, Boundary::Free, &x, &y, &q, &mut out);
+        assert!(bad > 100, "expected clipped particles, got {bad}");
+        let keep: Vec<bool> = (0..x.len())
+            .map(|p| {
+                let (sx, sy) = g.coords(x[p], y[p]);
+                (0.0..g.nx as f64).contains(&sx.floor()) && (0.0..g.ny as f64).contains(&sy.floor())
+            })
+            .collect();
+        let qk: Vec<f64> = (0..x.len())
+            .map(|p| if keep[p] { q[p] } else { 0.0 })
+            .collect();
+        let naive = naive_p2m_2d(&g, Boundary::Free, &x, &y, &qk);
+        let err = out
+            .iter()
+            .zip(&naive)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(err < 1e-12, "clipped free P2M vs naive: {err}");
+    }
+
+    /// Lattice-ordered, jittered particles (the remeshed case, several
+    /// chunks) take the banded path; it must equal the sorted path and the
+    /// naive sum, also across the periodic seam.
+    #[test]
+    fn banded_and_sorted_scatter_agree() {
+        let mut r = SplitMix64::new(77);
+        let (n1, h) = (200usize, 0.01);
+        let mut x = Vec::new();
+        let mut y = Vec::new();
+        for j in 0..n1 {
+            for i in 0..n1 {
+                x.push(0.3 + i as f64 * h + r.uniform(-1.5, 1.5) * h);
+                y.push(-0.2 + j as f64 * h + r.uniform(-1.5, 1.5) * h);
+            }
+        }
+        let q: Vec<f64> = (0..x.len()).map(|_| r.uniform(-1.0, 1.0)).collect();
+        assert!(x.len() > 2 * BAND_CHUNK);
+        let free = GridSpec2::covering(&x, &y, h, 3).unwrap();
+        // Periodic box smaller than the particle cloud: wraps and seams.
+        let per = GridSpec2::periodic_box(0.0, 0.0, 1.28, 1.28, 128, 128);
+        for (g, bc) in [(free, Boundary::Free), (per, Boundary::Periodic)] {
+            let mut a = vec![0.0; g.len()];
+            let mut b = vec![0.0; g.len()];
+            let mut banded = P2m::new();
+            assert_eq!(banded.p2m_2d(&g, bc, &x, &y, &q, &mut a), 0);
+            let total: usize = banded.bands.iter().map(|b| b.rows).sum();
+            assert!(
+                banded.bands.iter().all(|b| b.ok) && total <= 3 * g.ny + 8 * banded.bands.len(),
+                "banded path not taken"
+            );
+            let mut sorted = P2m::new();
+            sorted.sorted_only = true;
+            assert_eq!(sorted.p2m_2d(&g, bc, &x, &y, &q, &mut b), 0);
+            let err = a
+                .iter()
+                .zip(&b)
+                .map(|(p, s)| (p - s).abs())
+                .fold(0.0, f64::max);
+            assert!(err < 1e-12, "{bc:?}: banded vs sorted {err}");
+            let sa: f64 = a.iter().sum();
+            let sq: f64 = q.iter().sum();
+            assert!((sa - sq).abs() < 1e-10, "{bc:?}: total {sa} vs {sq}");
+        }
+    }
+
+    #[test]
+    fn p2m_is_independent_of_thread_count() {
+        let g = GridSpec2::new(0.0, 0.0, 0.01, 256, 200);
+        let (x, y, q) = random_particles(50_000, 0.05, 1.9, 5);
+        let mut a = vec![0.0; g.len()];
+        let mut b = vec![0.0; g.len()];
+        P2m::new().p2m_2d(&g, Boundary::Free, &x, &y, &q, &mut a);
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        pool.install(|| P2m::new().p2m_2d(&g, Boundary::Free, &x, &y, &q, &mut b));
+        assert!(
+            a == b,
+            "P2M must be bitwise deterministic across thread counts"
+        );
+    }
+
+    #[test]
+    fn p2m_conserves_moments_to_round_off() {
+        let g = GridSpec2::new(-2.0, -2.0, 0.05, 100, 90);
+        let (x, y, q) = random_particles(20_000, -1.5, 2.0, 3);
+        let mut out = vec![0.0; g.len()];
+        assert_eq!(
+            P2m::new().p2m_2d(&g, Boundary::Free, &x, &y, &q, &mut out),
+            0
+        );
+        let mut xs = Vec::new();
+        let mut ys = Vec::new();
+        for j in 0..g.ny {
+            for i in 0..g.nx {
+                let (a, b) = g.node(i, j);
+                xs.push(a);
+                ys.push(b);
+            }
+        }
+        let mp = moments(&x, &y, &q);
+        let mg = moments(&xs, &ys, &out);
+        let scale: f64 = q.iter().map(|v| v.abs()).sum::<f64>() * 4.0;
+        for k in 0..6 {
+            assert!(
+                (mp[k] - mg[k]).abs() < 1e-12 * scale,
+                "moment {k}: particles {} grid {}",
+                mp[k],
+                mg[k]
+            );
+        }
+    }
+
+    #[test]
+    fn m2p_reproduces_quadratics_and_matches_p2m_adjoint() {
+        let g = GridSpec2::new(-1.0, -1.0, 0.1, 30, 30);
+        let quad =
+            |x: f64, y: f64| 1.0 + 0.5 * x - 0.25 * y + 0.3 * x * x - 0.7 * x * y + 0.2 * y * y;
+        let field: Vec<f64> = (0..g.len())
+            .map(|k| {
+                let (a, b) = g.node(k % g.nx, k / g.nx);
+                quad(a, b)
+            })
+            .collect();
+        let (x, y, q) = random_particles(2000, -0.8, 1.7, 9);
+        let mut out = vec![0.0; x.len()];
+        m2p_2d(&g, Boundary::Free, [&field], &x, &y, [&mut out]);
+        for p in 0..x.len() {
+            assert!(
+                (out[p] - quad(x[p], y[p])).abs() < 1e-12,
+                "quadratic at particle {p}"
+            );
+        }
+        // Adjointness: <P2M q, f>_grid == <q, M2P f>_particles.
+        let mut grid = vec![0.0; g.len()];
+        P2m::new().p2m_2d(&g, Boundary::Free, &x, &y, &q, &mut grid);
+        let lhs: f64 = grid.iter().zip(&field).map(|(a, b)| a * b).sum();
+        let rhs: f64 = q.iter().zip(&out).map(|(a, b)| a * b).sum();
+        assert!(
+            (lhs - rhs).abs() < 1e-10 * lhs.abs().max(1.0),
+            "{lhs} vs {rhs}"
+        );
+    }
+
+    #[test]
+    fn far_and_non_finite_particles_are_handled() {
+        let g = GridSpec2::new(0.0, 0.0, 0.1, 10, 10);
+        let f = vec![1.0; g.len()];
+        let x = [0.5, 1e300, f64::NAN, -1e20, 0.05];
+        let y = [0.5, 0.5, 0.5, 0.5, 0.5];
+        let mut o = [0.0; 5];
+        m2p_2d(&g, Boundary::Free, [&f], &x, &y, [&mut o]);
+        assert!((o[0] - 1.0).abs() < 1e-14 && o[1] == 0.0 && o[2].is_nan() && o[3] == 0.0);
+        // s = 0.5: node -1 (weight M4'(1.5) = -1/16) is outside and dropped.
+        assert!(
+            (o[4] - 1.0625).abs() < 1e-14,
+            "clipped stencil at the edge: {}",
+            o[4]
+        );
+        let mut out = vec![0.0; g.len()];
+        let bad = P2m::new().p2m_2d(&g, Boundary::Free, &x, &y, &[1.0; 5], &mut out);
+        assert_eq!(bad, 4);
+        let mut pp = vec![0.0; g.len()];
+        let bad = P2m::new().p2m_2d(&g, Boundary::Periodic, &x, &y, &[1.0; 5], &mut pp);
+        assert_eq!(
+            bad, 3,
+            "NaN and absurdly far particles are dropped on a periodic grid"
+        );
+        let mut o = [0.0; 5];
+        m2p_2d(&g, Boundary::Periodic, [&f], &x, &y, [&mut o]);
+        assert!(o[1].is_nan() && o[2].is_nan() && o[3].is_nan() && (o[4] - 1.0).abs() < 1e-14);
+    }
+
+    #[test]
+    fn periodic_m2p_wraps() {
+        let n = 32;
+        let g = GridSpec2::periodic_box(0.0, 0.0, 1.0, 1.0, n, n);
+        let tau = std::f64::consts::TAU;
+        let field: Vec<f64> = (0..g.len())
+            .map(|k| {
+                let (a, b) = g.node(k % n, k / n);
+                (tau * a).sin() * (tau * b).cos()
+            })
+            .collect();
+        let x = [0.999, -0.01, 3.4, 0.5];
+        let y = [0.001, 0.98, -2.3, 0.25];
+        let mut u = [0.0; 4];
+        let mut u2 = [0.0; 4];
+        m2p_2d(
+            &g,
+            Boundary::Periodic,
+            [&field, &field],
+            &x,
+            &y,
+            [&mut u, &mut u2],
+        );
+        for p in 0..4 {
+            let exact = (tau * x[p]).sin() * (tau * y[p]).cos();
+            assert!((u[p] - exact).abs() < 2e-3, "p={p}: {} vs {exact}", u[p]);
+            assert_eq!(u[p], u2[p]);
+        }
+    }
+
+    #[test]
+    fn one_and_three_dimensional_transfers_conserve_moments() {
+        // 1D, periodic and free.
+        let mut r = SplitMix64::new(21);
+        let x: Vec<f64> = (0..500).map(|_| r.uniform(0.3, 2.6)).collect();
+        let q: Vec<f64> = (0..500).map(|_| r.uniform(-1.0, 1.0)).collect();
+        let g1 = GridSpec1::new(0.0, 0.05, 60);
+        let mut p2m = P2m::new();
+        let mut out = vec![0.0; 60];
+        for bc in [Boundary::Free, Boundary::Periodic] {
+            assert_eq!(p2m.p2m_1d(&g1, bc, &x, &q, &mut out), 0);
+            for m in 0..3 {
+                let mp: f64 = x.iter().zip(&q).map(|(a, w)| w * a.powi(m)).sum();
+                let mg: f64 = (0..60).map(|i| out[i] * (i as f64 * 0.05).powi(m)).sum();
+                assert!(
+                    (mp - mg).abs() < 1e-11,
+                    "1D {bc:?} moment {m}: {mp} vs {mg}"
+                );
+            }
+            let f: Vec<f64> = (0..60)
+                .map(|i| {
+                    let t = i as f64 * 0.05;
+                    2.0 - t + 0.5 * t * t
+                })
+                .collect();
+            let mut v = vec![0.0; x.len()];
+            m2p_1d(&g1, bc, &f, &x, &mut v);
+            for p in 0..x.len() {
+                let t = x[p];
+                assert!((v[p] - (2.0 - t + 0.5 * t * t)).abs() < 1e-12);
+            }
+        }
+        // 3D free: moments and parallel-vs-naive at a few nodes.
+        let g3 = GridSpec3::new([0.0, 0.0, 0.0], 0.1, [20, 18, 22]);
+        let n = 3000;
+        let px: Vec<f64> = (0..n).map(|_| r.uniform(0.3, 1.6)).collect();
+        let py: Vec<f64> = (0..n).map(|_| r.uniform(0.3, 1.4)).collect();
+        let pz: Vec<f64> = (0..n).map(|_| r.uniform(0.3, 1.8)).collect();
+        let pq: Vec<f64> = (0..n).map(|_| r.uniform(-1.0, 1.0)).collect();
+        let mut g = vec![0.0; g3.len()];
+        assert_eq!(
+            p2m.p2m_3d(&g3, Boundary::Free, &px, &py, &pz, &pq, &mut g),
+            0
+        );
+        let mut mp = [0.0; 4];
+        let mut mg = [0.0; 4];
+        for p in 0..n {
+            mp[0] += pq[p];
+            mp[1] += pq[p] * px[p] * py[p];
+            mp[2] += pq[p] * pz[p] * pz[p];
+            mp[3] += pq[p] * py[p];
+        }
+        for k in 0..g3.nz {
+            for j in 0..g3.ny {
+                for i in 0..g3.nx {
+                    let w = g[g3.index(i, j, k)];
+                    let (a, b, c) = (i as f64 * 0.1, j as f64 * 0.1, k as f64 * 0.1);
+                    mg[0] += w;
+                    mg[1] += w * a * b;
+                    mg[2] += w * c * c;
+                    mg[3] += w * b;
+                }
+            }
+        }
+        for k in 0..4 {
+            assert!(
+                (mp[k] - mg[k]).abs() < 1e-11,
+                "3D moment {k}: {} vs {}",
+                mp[k],
+                mg[k]
+            );
+        }
+        for &(i, j, k) in &[(5usize, 7usize, 9usize), (3, 3, 3), (10, 12, 15)] {
+            let naive: f64 = (0..n)
+                .map(|p| {
+                    pq[p]
+                        * m4::m4((px[p] - i as f64 * 0.1) / 0.1)
+                        * m4::m4((py[p] - j as f64 * 0.1) / 0.1)
+                        * m4::m4((pz[p] - k as f64 * 0.1) / 0.1)
+                })
+                .sum();
+            assert!((naive - g[g3.index(i, j, k)]).abs() < 1e-12);
+        }
+        // A lattice-aligned covering grid deposits everything.
+        let gc = GridSpec3::covering(&px, &py, &pz, 0.07, 2).unwrap();
+        let mut gcd = vec![0.0; gc.len()];
+        assert_eq!(
+            p2m.p2m_3d(&gc, Boundary::Free, &px, &py, &pz, &pq, &mut gcd),
+            0
+        );
+        let tot: f64 = gcd.iter().sum();
+        assert!(
+            (tot - mp[0]).abs() < 1e-11,
+            "3D covering total {tot} vs {}",
+            mp[0]
+        );
+        // 3D periodic: total weight is conserved and M2P reproduces constants.
+        let gp = GridSpec3::new([0.0, 0.0, 0.0], 0.25, [8, 8, 8]);
+        let mut gg = vec![0.0; gp.len()];
+        assert_eq!(
+            p2m.p2m_3d(&gp, Boundary::Periodic, &px, &py, &pz, &pq, &mut gg),
+            0
+        );
+        let tot: f64 = gg.iter().sum();
+        assert!(
+            (tot - mp[0]).abs() < 1e-11,
+            "3D periodic total {tot} vs {}",
+            mp[0]
+        );
+        let ones = vec![1.0; gp.len()];
+        let mut o = vec![0.0; n];
+        m2p_3d(&gp, Boundary::Periodic, [&ones], [&px, &py, &pz], [&mut o]);
+        assert!(o.iter().all(|v| (v - 1.0).abs() < 1e-14));
+    }
+}

@@ -1,0 +1,76 @@
+//! Allocation-free data parallelism over several output arrays at once.
+//!
+//! Particle kernels write several structure-of-arrays outputs (u, v, and
+//! velocity gradients, ...). Rayon's `par_chunks_mut` zips only a fixed number
+//! of slices; [`for_each_block`] instead splits an array of `F` equally long
+//! mutable slices recursively with `rayon::join`, so it needs no heap
+//! allocation per call and works for any `F`.
+
+/// Calls `f(start, outs)` in parallel on disjoint blocks of at most `block`
+/// consecutive indices; `outs[k]` is the sub-slice `[start, start + len)` of
+/// the `k`-th output. All outputs must have the same length.
+pub fn for_each_block<const F: usize, Op>(outs: [&mut [f64]; F], block: usize, f: &Op)
+where
+    Op: Fn(usize, [&mut [f64]; F]) + Sync,
+{
+    let n = if F == 0 { 0 } else { outs[0].len() };
+    for o in outs.iter() {
+        assert_eq!(o.len(), n, "for_each_block: outputs differ in length");
+    }
+    recurse(outs, 0, block.max(1), f);
+}
+
+fn recurse<const F: usize, Op>(outs: [&mut [f64]; F], start: usize, block: usize, f: &Op)
+where
+    Op: Fn(usize, [&mut [f64]; F]) + Sync,
+{
+    let n = if F == 0 { 0 } else { outs[0].len() };
+    if n <= block {
+        if n > 0 {
+            f(start, outs);
+        }
+        return;
+    }
+    // Split at a multiple of `block` so block boundaries do not depend on the
+    // recursion (deterministic work units).
+    let nblocks = n.div_ceil(block);
+    let mid = (nblocks / 2) * block;
+    let mut halves = outs.map(|o| {
+        let (a, b) = o.split_at_mut(mid);
+        (Some(a), Some(b))
+    });
+    let left: [&mut [f64]; F] = std::array::from_fn(|k| halves[k].0.take().expect("split"));
+    let right: [&mut [f64]; F] = std::array::from_fn(|k| halves[k].1.take().expect("split"));
+    rayon::join(
+        || recurse(left, start, block, f),
+        || recurse(right, start + mid, block, f),
+    );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn blocks_cover_every_index_once() {
+        let n = 10_007;
+        let mut a = vec![0.0; n];
+        let mut b = vec![0.0; n];
+        let mut c = vec![0.0; n];
+        for_each_block([&mut a, &mut b, &mut c], 64, &|start, [a, b, c]| {
+            assert!(a.len() <= 64);
+            for k in 0..a.len() {
+                a[k] += (start + k) as f64;
+                b[k] += 1.0;
+                c[k] = a.len() as f64;
+            }
+        });
+        for i in 0..n {
+            assert_eq!(a[i], i as f64);
+            assert_eq!(b[i], 1.0);
+        }
+        // Blocks start at multiples of 64: all full except the last.
+        assert_eq!(c[0], 64.0);
+        assert_eq!(c[n - 1], (n % 64) as f64);
+    }
+}
