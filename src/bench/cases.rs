@@ -66,6 +66,108 @@ pub fn accuracy(quick: bool) -> Vec<Sweep> {
             })
             .collect(),
     });
+    // vortex2d: Lamb-Oseen (free space) for every velocity method, with the
+    // step tied to h so that space and time errors are both O(h^2).
+    let hs: &[f64] = if quick {
+        &[0.25, 0.125]
+    } else {
+        &[0.25, 0.125, 0.0625]
+    };
+    for velocity in ["vic", "direct", "fmm", "treecode"] {
+        if quick && velocity == "treecode" {
+            continue;
+        }
+        out.push(Sweep {
+            case: "lamb_oseen",
+            solver: "vortex2d",
+            method: velocity.to_string(),
+            error_key: "error_l2",
+            variable: "h",
+            expected_order: Some((1.8, 3.2)),
+            runs: hs
+                .iter()
+                .map(|&h| {
+                    let scene = format!(
+                        "name = \"bench lamb_oseen\"\nsolver = \"vortex2d\"\npreset = \"lamb_oseen\"\n\
+                         [params]\nnu = 0.01\nt0 = 25\n[resolution]\nh = {h}\n[time]\nend = 1.0\ndt = {}\n\
+                         [method]\nvelocity = \"{velocity}\"\ntolerance = 1e-6\n",
+                        h / 2.0
+                    );
+                    (h, "nu=0.01 t0=25 dt=h/2".to_string(), scene)
+                })
+                .collect(),
+        });
+    }
+    let ns: &[usize] = if quick { &[16, 32] } else { &[16, 32, 64, 128] };
+    out.push(Sweep {
+        case: "taylor_green",
+        solver: "vortex2d",
+        method: "vic".to_string(),
+        error_key: "error_l2",
+        variable: "h",
+        expected_order: Some((1.8, 2.4)),
+        runs: ns
+            .iter()
+            .map(|&n| {
+                let h = 2.0 * std::f64::consts::PI / n as f64;
+                let scene = format!(
+                    "name = \"bench taylor_green\"\nsolver = \"vortex2d\"\npreset = \"taylor_green\"\n\
+                     [params]\nnu = 0.02\n[resolution]\nh = {h}\n[time]\nend = 1.0\ndt = {}\n",
+                    h / 4.0
+                );
+                (h, "nu=0.02 dt=h/4".to_string(), scene)
+            })
+            .collect(),
+    });
+    // sph1d: Sod's shock tube, L1 density error at t = 0.2 (first order: shocks).
+    let lefts: &[usize] = if quick {
+        &[160, 320]
+    } else {
+        &[160, 320, 640, 1280]
+    };
+    out.push(Sweep {
+        case: "sod_shock_tube",
+        solver: "sph1d",
+        method: "monaghan_av".to_string(),
+        error_key: "error_l1",
+        variable: "h",
+        expected_order: Some((0.7, 1.3)),
+        runs: lefts
+            .iter()
+            .map(|&n| {
+                let h = 0.5 / n as f64;
+                let scene = format!(
+                    "name = \"bench sod\"\nsolver = \"sph1d\"\npreset = \"sod_shock_tube\"\n\
+                     [resolution]\nh = {h}\n[time]\nend = 0.2\n"
+                );
+                (h, format!("particles={}", n + n / 8), scene)
+            })
+            .collect(),
+    });
+    // levelset2d: Zalesak's disk after one revolution.
+    let lh: &[f64] = if quick {
+        &[0.04, 0.02]
+    } else {
+        &[0.04, 0.02, 0.01]
+    };
+    out.push(Sweep {
+        case: "zalesak_disk",
+        solver: "levelset2d",
+        method: "fast_marching".to_string(),
+        error_key: "shape_error",
+        variable: "h",
+        expected_order: None,
+        runs: lh
+            .iter()
+            .map(|&h| {
+                let scene = format!(
+                    "name = \"bench zalesak\"\nsolver = \"levelset2d\"\npreset = \"zalesak_disk\"\n\
+                     [resolution]\nh = {h}\n[time]\nend = 1.0\n"
+                );
+                (h, String::new(), scene)
+            })
+            .collect(),
+    });
     out
 }
 
@@ -102,5 +204,64 @@ pub fn stability(quick: bool) -> Vec<StabilitySweep> {
             },
         });
     }
+    // vortex2d: the Lagrangian CFL, with remeshing every step and never.
+    let vh: &[f64] = if quick { &[0.1] } else { &[0.1, 0.05] };
+    let vl: &[f64] = if quick {
+        &[0.5, 20.0]
+    } else {
+        &[0.25, 0.5, 1.0, 2.0, 5.0, 20.0]
+    };
+    for remesh in [true, false] {
+        let mut runs = Vec::new();
+        for &h in vh {
+            for &c in vl {
+                let scene = format!(
+                    "name = \"stability merger\"\nsolver = \"vortex2d\"\npreset = \"vortex_merger\"\n\
+                     [resolution]\nh = {h}\n[time]\nend = 4.0\nlcfl = {c}\n[method]\nremesh = {remesh}\n"
+                );
+                runs.push((c, h, scene));
+            }
+        }
+        out.push(StabilitySweep {
+            solver: "vortex2d",
+            method: if remesh {
+                "vic_remeshed"
+            } else {
+                "vic_no_remesh"
+            }
+            .to_string(),
+            knob: "lcfl",
+            error_key: "circulation_drift",
+            bound: 1e-6,
+            runs,
+            defaults: if remesh { vec![0.5] } else { vec![] },
+        });
+    }
+    // sph1d: a fixed step as a multiple of the acoustic CFL step.
+    let multiples: &[f64] = if quick {
+        &[0.5, 20.0]
+    } else {
+        &[0.25, 0.5, 1.0, 2.0, 5.0, 20.0]
+    };
+    let mut runs = Vec::new();
+    for &k in multiples {
+        // The acoustic step at cfl 0.3 on the left state: 0.3 h / c, c = sqrt(1.4).
+        let h = 0.5 / 160.0;
+        let dt = k * 0.3 * h / 1.4f64.sqrt();
+        let scene = format!(
+            "name = \"stability sod\"\nsolver = \"sph1d\"\npreset = \"sod_shock_tube\"\n\
+             [resolution]\nh = {h}\n[time]\nend = 0.2\ndt = {dt}\n"
+        );
+        runs.push((k, h, scene));
+    }
+    out.push(StabilitySweep {
+        solver: "sph1d",
+        method: "sod".to_string(),
+        knob: "dt_over_cfl",
+        error_key: "error_l1",
+        bound: 0.02,
+        runs,
+        defaults: vec![0.5],
+    });
     out
 }

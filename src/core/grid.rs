@@ -364,10 +364,10 @@ impl Grid3 {
 pub fn fft_friendly_size(n: usize) -> usize {
     let mut m = n.max(4);
     loop {
-        if m % 2 == 0 {
+        if m.is_multiple_of(2) {
             let mut r = m;
             for p in [2, 3, 5] {
-                while r % p == 0 {
+                while r.is_multiple_of(p) {
                     r /= p;
                 }
             }

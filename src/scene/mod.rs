@@ -36,7 +36,15 @@ use toml::Table;
 use crate::core::integrators::Integrator;
 
 /// The solvers a scene may name.
-pub const SOLVERS: &[&str] = &["advect2d", "vortex2d"];
+pub const SOLVERS: &[&str] = &[
+    "advect2d",
+    "vortex2d",
+    "sph1d",
+    "sph2d",
+    "sph3d",
+    "levelset2d",
+    "levelset3d",
+];
 
 /// Number type of the particle fields written to the MCAP file.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

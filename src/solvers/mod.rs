@@ -11,6 +11,8 @@
 //! never by panicking.
 pub mod advection;
 pub mod driver;
+pub mod levelset;
+pub mod sph;
 pub mod vortex;
 
 use std::fmt;
@@ -226,6 +228,8 @@ pub fn configure(scene: &Scene) -> Result<Box<dyn Configured>, SceneError> {
     match scene.solver.as_str() {
         "advect2d" => advection::configure(scene),
         "vortex2d" => vortex::configure(scene),
+        "sph1d" | "sph2d" | "sph3d" => sph::configure(scene),
+        "levelset2d" | "levelset3d" => levelset::configure(scene),
         other => Err(SceneError::one(
             "solver",
             format!("unknown solver \"{other}\""),

@@ -62,6 +62,7 @@ fn bench_stability_quick_catches_the_known_failures_and_passes_the_defaults() {
     let rows = bench::stability(true, &mut |_| {}).unwrap();
     bench::write_stability(dir.path(), &rows).unwrap();
     let class = |method: &str, value: f64| {
+        // The first run of this method and knob value (the coarsest h).
         rows.iter()
             .find(|r| r.method == method && r.value == value)
             .unwrap_or_else(|| panic!("no run {method} {value}"))
@@ -76,6 +77,10 @@ fn bench_stability_quick_catches_the_known_failures_and_passes_the_defaults() {
     );
     // Euler is unstable on rotation at any step; the drift guard catches it.
     assert_eq!(class("euler", 0.5), Class::Failed);
+    // The vortex method at LCFL 20 (remeshed): the guard fires.
+    assert_eq!(class("vic_remeshed", 20.0), Class::Failed);
+    // SPH with a step 20 times its acoustic CFL limit.
+    assert_eq!(class("sod", 20.0), Class::Failed);
     for sweep in bench::cases::stability(true) {
         for &d in &sweep.defaults {
             let r = rows
@@ -96,4 +101,8 @@ fn bench_stability_quick_catches_the_known_failures_and_passes_the_defaults() {
     let csv = std::fs::read_to_string(dir.path().join("stability.csv")).unwrap();
     assert!(csv.lines().count() == rows.len() + 1 && csv.contains(",failed,"));
     assert!(dir.path().join("stability_advect2d_rk3.png").exists());
+    assert!(dir
+        .path()
+        .join("stability_vortex2d_vic_remeshed.svg")
+        .exists());
 }

@@ -13,6 +13,7 @@
 //! `params.region = "domain"` (default) seeds the whole unit square with
 //! `c` = 1 inside the disk and 0 outside; `"disk"` seeds the disk alone.
 pub mod flows;
+pub mod flows3d;
 
 use rayon::prelude::*;
 

@@ -1,0 +1,231 @@
+//! Timing of one RK3 step of the free-space VIC solver at ~1e6 particles on a
+//! 1024^2 grid (padded FFTs 2048^2), broken into its parts, and of the direct
+//! Biot-Savart sum at N = 1e4. Run with `cargo run --release --example bench_vic`.
+use partiflow::core::biot_savart::{biot_savart_2d, biot_savart_2d_with_gradient, Blobs};
+use partiflow::core::finite_difference::{curl_of_stream_function, max_velocity_gradient, FdOrder};
+use partiflow::core::grid::GridSpec2;
+use partiflow::core::interpolation::{m2p_2d, Boundary, P2m};
+use partiflow::core::poisson::FreeSpacePoisson2;
+use partiflow::core::remesh::{ParticleBuffers2, Remesher2};
+use partiflow::core::rng::SplitMix64;
+use partiflow::solvers::vortex::vic::{VortexConfig, VortexSolver2};
+use std::time::Instant;
+
+/// Process CPU time (user + system, all threads) from /proc/self/stat, in
+/// seconds (clock ticks of 1/100 s). On a shared machine the wall-clock time
+/// of a 2-thread run is inflated by other processes; CPU time / threads is
+/// what the run would take on 2 idle cores.
+fn cpu_time() -> f64 {
+    let s = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let after = s.rsplit(')').next().unwrap_or("");
+    let f: Vec<&str> = after.split_whitespace().collect();
+    let tick = |k: usize| f.get(k).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    (tick(11) + tick(12)) / 100.0
+}
+
+/// (best wall-clock seconds, mean CPU seconds per call / threads).
+fn best_of<T>(reps: usize, mut f: impl FnMut() -> T) -> (f64, f64) {
+    let mut best = f64::INFINITY;
+    let c0 = cpu_time();
+    for _ in 0..reps {
+        let t = Instant::now();
+        std::hint::black_box(f());
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    let threads = rayon::current_num_threads() as f64;
+    (best, (cpu_time() - c0) / reps as f64 / threads)
+}
+
+fn main() {
+    println!("rayon threads: {}", rayon::current_num_threads());
+    let n_side = 1000usize;
+    let h = 1.0 / n_side as f64;
+    let cfg = VortexConfig::free_space(h, 0.0);
+    let sd = 0.3;
+    let t = Instant::now();
+    let solver = VortexSolver2::from_vorticity(cfg, [0.0, 1.0, 0.0, 1.0], |x, y| {
+        (-((x - 0.5).powi(2) + (y - 0.5).powi(2)) / (2.0 * sd * sd)).exp()
+    })
+    .unwrap();
+    println!(
+        "setup: {} particles in {:.3} s",
+        solver.len(),
+        t.elapsed().as_secs_f64()
+    );
+    let (x, y, g) = (
+        solver.x().to_vec(),
+        solver.y().to_vec(),
+        solver.gamma().to_vec(),
+    );
+    let grid = GridSpec2::covering(&x, &y, h, cfg.margin).unwrap();
+    println!(
+        "grid {} x {} (padded FFT {} x {})",
+        grid.nx,
+        grid.ny,
+        2 * grid.nx,
+        2 * grid.ny
+    );
+
+    // Components of one velocity evaluation.
+    let n = grid.len();
+    let mut omega = vec![0.0; n];
+    let mut psi = vec![0.0; n];
+    let mut ug = vec![0.0; n];
+    let mut vg = vec![0.0; n];
+    let mut u = vec![0.0; x.len()];
+    let mut v = vec![0.0; x.len()];
+    let mut p2m = P2m::new();
+    let t = Instant::now();
+    let mut poisson = FreeSpacePoisson2::new(grid.nx, grid.ny, h);
+    println!(
+        "free-space plan + Green's function FFT: {:.3} s (once per grid size)",
+        t.elapsed().as_secs_f64()
+    );
+    let reps = 10;
+    let t_cover = best_of(reps, || GridSpec2::covering(&x, &y, h, cfg.margin));
+    let t_p2m = best_of(reps, || {
+        p2m.p2m_2d(&grid, Boundary::Free, &x, &y, &g, &mut omega)
+    });
+    let t_fft = best_of(reps, || poisson.solve_psi(&omega, &mut psi));
+    let t_fd = best_of(reps, || {
+        curl_of_stream_function(
+            &psi,
+            grid.nx,
+            grid.ny,
+            h,
+            Boundary::Free,
+            FdOrder::Fourth,
+            &mut ug,
+            &mut vg,
+        )
+    });
+    let t_grad = best_of(reps, || {
+        max_velocity_gradient(&ug, &vg, grid.nx, grid.ny, h, Boundary::Free)
+    });
+    let t_m2p = best_of(reps, || {
+        m2p_2d(&grid, Boundary::Free, [&ug, &vg], &x, &y, [&mut u, &mut v])
+    });
+    let mut rm = Remesher2::new();
+    let mut out = ParticleBuffers2::default();
+    let t_remesh = best_of(reps, || {
+        rm.remesh(&grid, Boundary::Free, &x, &y, &g, cfg.cutoff, &mut out)
+    });
+    let add = |a: (f64, f64), b: (f64, f64)| (a.0 + b.0, a.1 + b.1);
+    let stage = add(add(add(add(t_cover, t_p2m), t_fft), t_fd), t_m2p);
+    println!("per velocity evaluation: best wall ms | CPU ms / thread (= idle 2-core estimate)");
+    let row =
+        |name: &str, t: (f64, f64)| println!("  {name:<16}{:8.2} | {:8.2}", 1e3 * t.0, 1e3 * t.1);
+    row("covering grid", t_cover);
+    row("P2M (16/part.)", t_p2m);
+    row("FFT Poisson", t_fft);
+    row("4th-order curl", t_fd);
+    row("M2P u,v", t_m2p);
+    row("= stage", stage);
+    row("max|grad u|", t_grad);
+    row("remesh", t_remesh);
+    let step = add(add((3.0 * stage.0, 3.0 * stage.1), t_grad), t_remesh);
+    println!(
+        "sum of parts for one RK3 step: {:.1} | {:.1} ms; FFTs alone {:.1} | {:.1} ms; ratio {:.2} | {:.2}",
+        1e3 * step.0,
+        1e3 * step.1,
+        3e3 * t_fft.0,
+        3e3 * t_fft.1,
+        step.0 / (3.0 * t_fft.0),
+        step.1 / (3.0 * t_fft.1)
+    );
+
+    // Whole solver step (stable_dt evaluation reused as stage 1). The square
+    // patch above rotates and outgrows 1024^2 within a step; an axisymmetric
+    // Gaussian vortex whose 1e-8 cut-off radius is 500 cells keeps its
+    // support, so the solver runs on a 1024^2 grid throughout.
+    let s = 500.0 * h / (2.0f64 * 18.42).sqrt();
+    let mut solver = VortexSolver2::from_vorticity(cfg, [0.0, 1.0, 0.0, 1.0], |x, y| {
+        (-((x - 0.5).powi(2) + (y - 0.5).powi(2)) / (2.0 * s * s)).exp()
+    })
+    .unwrap();
+    let (gs, _) = solver.grid_vorticity().unwrap();
+    println!(
+        "disc vortex: {} particles, grid {} x {}",
+        solver.len(),
+        gs.nx,
+        gs.ny
+    );
+    let dt = solver.stable_dt().unwrap().dt;
+    solver.step(dt).unwrap(); // warm-up: builds the cached plans
+    let mut best = f64::INFINITY;
+    let mut best_t = None;
+    let c0 = cpu_time();
+    let nsteps = 4;
+    for _ in 0..nsteps {
+        let t = Instant::now();
+        let dt = solver.stable_dt().unwrap().dt;
+        let r = solver.step(dt).unwrap();
+        let e = t.elapsed().as_secs_f64();
+        if e < best {
+            best = e;
+            best_t = Some(r.timings);
+        }
+    }
+    let step_cpu = (cpu_time() - c0) / nsteps as f64 / rayon::current_num_threads() as f64;
+    let tm = best_t.unwrap();
+    let (gs, _) = solver.grid_vorticity().unwrap();
+    println!(
+        "after {} steps: {} particles, grid {} x {}",
+        nsteps + 1,
+        solver.len(),
+        gs.nx,
+        gs.ny
+    );
+    println!(
+        "solver phases (ms, {} evaluations): grid {:.1}, P2M {:.1}, Poisson FFT {:.1}, differencing {:.1}, M2P {:.1}, RK update {:.1}, remesh {:.1}, diagnostics {:.1}",
+        tm.evaluations,
+        1e3 * tm.grid,
+        1e3 * tm.p2m,
+        1e3 * tm.poisson,
+        1e3 * tm.differencing,
+        1e3 * tm.m2p,
+        1e3 * tm.update,
+        1e3 * tm.remesh,
+        1e3 * tm.diagnostics
+    );
+    println!(
+        "VortexSolver2: one RK3 step (3 evaluations + remesh + diagnostics), {} particles: best wall {:.1} ms = {:.2} x its FFTs; CPU/thread {:.1} ms = {:.2} x",
+        solver.len(),
+        1e3 * best,
+        best / (3.0 * t_fft.0),
+        1e3 * step_cpu,
+        step_cpu / (3.0 * t_fft.1)
+    );
+
+    // Direct Biot-Savart, N = 1e4.
+    let nd = 10_000;
+    let mut r = SplitMix64::new(1);
+    let bx: Vec<f64> = (0..nd).map(|_| r.uniform(-1.0, 1.0)).collect();
+    let by: Vec<f64> = (0..nd).map(|_| r.uniform(-1.0, 1.0)).collect();
+    let bg: Vec<f64> = (0..nd).map(|_| r.uniform(-1.0, 1.0)).collect();
+    let src = Blobs {
+        x: &bx,
+        y: &by,
+        gamma: &bg,
+        sigma: 0.02,
+    };
+    let (mut du, mut dv) = (vec![0.0; nd], vec![0.0; nd]);
+    let (td, tdc) = best_of(3, || biot_savart_2d(&src, &bx, &by, &mut du, &mut dv));
+    let mut gr = vec![vec![0.0; nd]; 4];
+    let (tg, tgc) = best_of(3, || {
+        let [a, b, c, d] = &mut gr[..] else {
+            unreachable!()
+        };
+        biot_savart_2d_with_gradient(&src, &bx, &by, [&mut du, &mut dv], [a, b, c, d])
+    });
+    let pairs = (nd * nd) as f64;
+    println!(
+        "direct Biot-Savart N = {nd}: best wall {:.1} ms = {:.3e} pairs/s (CPU/thread {:.3e} pairs/s); with gradients {:.1} ms = {:.3e} pairs/s (CPU/thread {:.3e})",
+        1e3 * td,
+        pairs / td,
+        pairs / tdc,
+        1e3 * tg,
+        pairs / tg,
+        pairs / tgc
+    );
+}

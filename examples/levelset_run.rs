@@ -1,0 +1,73 @@
+//! Runs a level-set preset from a scene file or inline TOML body and prints
+//! the final diagnostics and the wall time (release runs of the issue's
+//! validation cases: single vortex at h = 1/256, Enright at 100^3).
+//!
+//! Usage: `cargo run --release --example levelset_run -- SOLVER PRESET END "EXTRA TOML"`
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+use partiflow::scene::Scene;
+use partiflow::solvers::driver::{run, Plan};
+use partiflow::solvers::levelset::{LevelSet, LevelSetConfig};
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let (solver, preset, end) = (&args[1], &args[2], &args[3]);
+    let extra = args
+        .get(4)
+        .cloned()
+        .unwrap_or_default()
+        .replace("\\n", "\n");
+    let text = format!("name = \"r\"\nsolver = \"{solver}\"\npreset = \"{preset}\"\n{extra}\n[time]\nend = {end}\n");
+    let text = if extra.contains("[time]") {
+        text.replace(&format!("\n[time]\nend = {end}\n"), "\n")
+            .replace("[time]", &format!("[time]\nend = {end}"))
+    } else {
+        text
+    };
+    let scene = Scene::parse(&text).unwrap_or_else(|e| panic!("{e}\n{text}"));
+    let mut solver =
+        LevelSet::new(LevelSetConfig::from_scene(&scene).unwrap_or_else(|e| panic!("{e}")));
+    let end: f64 = end.parse().unwrap();
+    let plan = Plan {
+        frame_times: if end > 0.0 { vec![0.0, end] } else { vec![0.0] },
+        dt: scene.time.dt,
+        fields: vec!["phi".into()],
+    };
+    let mut frames = Vec::new();
+    let t0 = Instant::now();
+    let r = run(
+        &mut solver,
+        &plan,
+        &mut frames,
+        &AtomicBool::new(false),
+        &mut |_| {},
+    )
+    .unwrap();
+    let wall = t0.elapsed().as_secs_f64();
+    println!("outcome {:?}", r.outcome);
+    println!("wall {wall:.3} s");
+    if let Some((_, d)) = frames.first() {
+        println!("initial {:?}", d.0);
+    }
+    if let Some((_, d)) = frames.last() {
+        println!("final {:?}", d.0);
+    }
+    if let Ok(step) = std::env::var("DUMP") {
+        let step: usize = step.parse().unwrap();
+        let g = solver.phi_grid();
+        for j in (0..g.ny).rev().step_by(step) {
+            let row: String = (0..g.nx)
+                .step_by(step)
+                .map(|i| {
+                    if g.values[i + g.nx * j] < 0.0 {
+                        '#'
+                    } else {
+                        '.'
+                    }
+                })
+                .collect();
+            println!("{row}");
+        }
+    }
+}

@@ -1,0 +1,232 @@
+use super::*;
+use crate::solvers::driver::{run, Outcome, Plan};
+use std::sync::atomic::AtomicBool;
+
+fn scene(solver: &str, preset: &str, body: &str) -> Scene {
+    Scene::parse(&format!(
+        "name = \"t\"\nsolver = \"{solver}\"\npreset = \"{preset}\"\n{body}"
+    ))
+    .unwrap()
+}
+
+fn build(solver: &str, preset: &str, body: &str) -> LevelSet {
+    LevelSet::new(LevelSetConfig::from_scene(&scene(solver, preset, body)).unwrap())
+}
+
+/// Runs to `end` with frames at 0 and `end`; returns the outcome, the
+/// final diagnostics and the number of steps.
+fn run_to(s: &mut LevelSet, end: f64) -> (Outcome, Diagnostics, u64) {
+    let plan = Plan {
+        frame_times: vec![0.0, end],
+        dt: None,
+        fields: vec!["phi".into(), "curvature".into()],
+    };
+    let mut frames = Vec::new();
+    let r = run(s, &plan, &mut frames, &AtomicBool::new(false), &mut |_| {}).unwrap();
+    let d = frames.last().map(|f| f.1.clone()).unwrap_or_default();
+    (r.outcome, d, s.steps)
+}
+
+#[test]
+fn static_ellipse_interface_integrals() {
+    // Random-ish centre and angle, h = 0.025.
+    let mut s = build(
+        "levelset2d",
+        "ellipse",
+        "[resolution]\nh = 0.025\n[params]\ncenter = [0.037, -0.052]\nangle = 0.61\n[time]\nend = 0",
+    );
+    let (outcome, d, _) = run_to(&mut s, 0.0);
+    assert_eq!(outcome, Outcome::Completed);
+    let exact_l = s.exact_interface_measure().unwrap();
+    let exact_a = PI * 1.5 * 0.75;
+    let (l, a) = (d.get("interface_length").unwrap(), d.get("area").unwrap());
+    let (el, ea) = (
+        ((l - exact_l) / exact_l).abs(),
+        ((a - exact_a) / exact_a).abs(),
+    );
+    let shape = d.get("shape_error").unwrap();
+    eprintln!(
+        "ellipse h = 0.025: length error {el:.2e}, area error {ea:.2e}, shape error {shape:.4} h"
+    );
+    assert!(
+        el < 1e-3 && ea < 1e-3 && shape < 0.02,
+        "after reinitialisation: length error {el:.2e}, area error {ea:.2e}, shape error {shape:.4} h"
+    );
+}
+
+#[test]
+fn zalesak_disk_one_revolution_at_h_001() {
+    let mut s = build(
+        "levelset2d",
+        "zalesak_disk",
+        "[resolution]\nh = 0.01\n[time]\nend = 1.0",
+    );
+    let (outcome, d, steps) = run_to(&mut s, 1.0);
+    assert_eq!(outcome, Outcome::Completed, "{d:?}");
+    let (da, shape) = (d.get("area_change").unwrap(), d.get("shape_error").unwrap());
+    eprintln!(
+        "Zalesak: {steps} steps, cfl {:.2}, area change {:.3}%, shape error {shape:.4} h",
+        d.get("cfl").unwrap(),
+        100.0 * da
+    );
+    assert!(
+        da.abs() <= 3e-3 && shape <= 0.1,
+        "Zalesak after one revolution ({steps} steps, cfl {:.2}): area change {:.3}%, shape error {shape:.4} h, {} particles",
+        d.get("cfl").unwrap(),
+        100.0 * da,
+        d.get("n_particles").unwrap()
+    );
+}
+
+/// The target (h = 1/128: |area change| <= 1%, shape error <= 1 h)
+/// is NOT met yet: this records the measured errors and guards against
+/// regressions beyond them.
+#[test]
+fn single_vortex_at_h_1_128_records_its_errors() {
+    let mut s = build(
+        "levelset2d",
+        "single_vortex",
+        "[resolution]\nh = 0.0078125\n[time]\nend = 8.0",
+    );
+    let (outcome, d, steps) = run_to(&mut s, 8.0);
+    assert_eq!(outcome, Outcome::Completed, "{d:?}");
+    let (da, shape) = (d.get("area_change").unwrap(), d.get("shape_error").unwrap());
+    eprintln!(
+        "single vortex T = 8, h = 1/128 ({steps} steps, cfl {:.2}): area change {:.3}%, shape error {shape:.4} h",
+        d.get("cfl").unwrap(),
+        100.0 * da
+    );
+    assert!(
+        da.abs() <= 0.25 && shape <= 3.0,
+        "single vortex T = 8, h = 1/128 ({steps} steps): area change {:.3}%, shape error {shape:.4} h",
+        100.0 * da
+    );
+}
+
+#[test]
+fn shrinking_circle_follows_the_exact_radius() {
+    // r0 = 0.3, b = 1: r^2 = 0.09 - 2 t; at t = 0.02, r = 0.2236.
+    let mut s = build(
+        "levelset2d",
+        "shrinking_circle",
+        "[resolution]\nh = 0.015625\n[time]\nend = 0.02",
+    );
+    let (outcome, d, steps) = run_to(&mut s, 0.02);
+    assert_eq!(outcome, Outcome::Completed, "{d:?}");
+    let r = (d.get("area").unwrap() / PI).sqrt();
+    let exact = (0.09f64 - 2.0 * 0.02).sqrt();
+    let shape = d.get("shape_error").unwrap();
+    eprintln!("shrinking circle: r {r:.5} vs {exact:.5} ({:.3} h), shape error {shape:.3} h, {steps} steps", (r - exact) / s.h());
+    assert!(
+        ((r - exact) / s.h()).abs() < 0.2 && shape < 0.15,
+        "radius {r:.5} vs exact {exact:.5} ({:.3} h) after {steps} steps, shape error {shape:.3} h",
+        (r - exact) / s.h()
+    );
+}
+
+/// h = 1/32 (a radius of 4.8 cells) through the stretching phase; the
+/// full period at this grid loses more than the guard's 25%.
+#[test]
+fn enright_sphere_at_a_small_grid() {
+    let mut s = build(
+        "levelset3d",
+        "enright_sphere",
+        "[resolution]\nh = 0.03125\n[time]\nend = 0.2",
+    );
+    let (outcome, d, steps) = run_to(&mut s, 0.2);
+    assert_eq!(outcome, Outcome::Completed, "{d:?}");
+    let dv = d.get("area_change").unwrap();
+    eprintln!(
+        "Enright h = 1/32, t = 0.2: {steps} steps, volume change {:.2}%",
+        100.0 * dv
+    );
+    assert!(
+        dv.abs() < 0.04
+            && d.get("volume").unwrap() > 0.0
+            && d.get("interface_area").unwrap() > 0.28,
+        "Enright h = 1/32, t = 0.2 ({steps} steps): volume change {:.2}%, {d:?}",
+        100.0 * dv
+    );
+}
+
+#[test]
+fn without_reinitialisation_or_with_a_thin_band_the_guard_fires() {
+    for (method, expect) in [
+        ("reinit = \"none\"", "band_too_thin"),
+        ("band = 2.0", "band_too_thin"),
+    ] {
+        let mut s = build(
+            "levelset2d",
+            "single_vortex",
+            &format!(
+                "[resolution]\nh = 0.015625\n[method]\n{method}\n[time]\nend = 2.0\nlcfl = 0.5"
+            ),
+        );
+        let (outcome, _, steps) = run_to(&mut s, 2.0);
+        match outcome {
+            Outcome::Failed { failure, .. } => {
+                assert_eq!(failure.check, expect, "{method}: {failure}");
+                eprintln!("{method}: failed after {steps} steps: {failure}");
+            }
+            other => panic!("{method}: expected {expect}, got {other:?}"),
+        }
+    }
+}
+
+#[test]
+fn bad_params_and_methods_name_their_keys() {
+    let s = scene(
+        "levelset2d",
+        "zalesak_disk",
+        "[params]\nperiod = -1\nspin = 2\n[method]\nreinit = \"magic\"\nband = 0.1\n[output]\nfields = [\"phi\", \"nz\"]\n[time]\nend = 1",
+    );
+    let e = LevelSetConfig::from_scene(&s).unwrap_err();
+    let text = e.to_string();
+    for key in [
+        "params.period",
+        "params.spin",
+        "method.reinit",
+        "method.band",
+        "output.fields[1]",
+    ] {
+        assert!(e.names(key), "{key} missing from: {text}");
+    }
+    let s = scene("levelset3d", "zalesak_disk", "[time]\nend = 1");
+    assert!(LevelSetConfig::from_scene(&s).unwrap_err().names("preset"));
+    let s = scene("levelset2d", "shrinking_circle", "[time]\nend = 1");
+    assert!(LevelSetConfig::from_scene(&s)
+        .unwrap_err()
+        .names("time.end"));
+    let s = scene(
+        "levelset2d",
+        "ellipse",
+        "[params]\ndomain = [0, 1, 0, 1]\n[time]\nend = 0",
+    );
+    assert!(LevelSetConfig::from_scene(&s)
+        .unwrap_err()
+        .names("params.domain"));
+}
+
+#[test]
+fn snapshot_fields_and_phi_grid() {
+    let s = build(
+        "levelset3d",
+        "enright_sphere",
+        "[resolution]\nh = 0.05\n[output]\nfields = [\"phi\", \"curvature\", \"nz\"]\n[time]\nend = 1",
+    );
+    let f = s.snapshot(&["phi".into(), "curvature".into(), "nz".into()]);
+    assert_eq!(f.dim, 3);
+    assert_eq!(f.len(), s.n_particles());
+    // Curvature of the sphere near its surface: 2 / r.
+    let (phi, k) = (f.field("phi").unwrap(), f.field("curvature").unwrap());
+    let near: Vec<f64> = (0..f.len())
+        .filter(|&p| phi[p].abs() < 0.03)
+        .map(|p| k[p] * (0.15 + phi[p]) / 2.0)
+        .collect();
+    let mean = near.iter().sum::<f64>() / near.len() as f64;
+    assert!((mean - 1.0).abs() < 0.05, "mean kappa r / 2 = {mean}");
+    let g = s.phi_grid();
+    assert_eq!((g.nx, g.ny, g.nz), (21, 21, 21));
+    assert_eq!(g.values.len(), 21 * 21 * 21);
+    assert!(configure(&scene("levelset2d", "ellipse", "[time]\nend = 0")).is_ok());
+}

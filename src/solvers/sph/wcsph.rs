@@ -1,0 +1,197 @@
+//! Weakly compressible SPH: the rates of the fluid particles.
+//!
+//! ```text
+//! drho_i/dt = sum_j m (v_i - v_j) . grad W_ij                       (continuity)
+//!           + delta h c0 sum_j (m / rho_j) psi_ij . grad W_ij        (delta-SPH)
+//! dv_i/dt   = -sum_j m (p_i / rho_i^2 + p_j / rho_j^2) grad W_ij     (pressure)
+//!           + sum_j m nu (rho_i + rho_j) / (rho_i rho_j) F_ij r^2 / (r^2 + 0.01 h^2) v_ij   (Morris)
+//!           - sum_j m Pi_ij grad W_ij + g                            (Monaghan AV, body force)
+//! p = B ((rho / rho0)^7 - 1),  B = rho0 c0^2 / 7                     (Tait)
+//! ```
+//!
+//! `grad W_ij = F_ij (x_i - x_j)`. The density diffusion is that of
+//! Molteni & Colagrossi (2009) with the hydrostatic part removed (Fourtakas
+//! et al. 2019), `psi_ij = 2 (rho_j - rho_i - rho0 g.(x_j - x_i) / c0^2)
+//! (x_j - x_i) / r^2`, between fluid particles only. Walls enter through the
+//! pressure and density of [`super::adami2012_walls`] and, in the viscous
+//! term, their no-slip velocity.
+//!
+//! Particle shifting (Lind et al. 2012): after each step
+//! `dr_i = -A h |v_i| dt sum_j V_j (1 + 0.2 (W_ij / W(dx))^4) grad W_ij`,
+//! limited to `0.1 dx`, skipped near the free surface (where the position
+//! divergence `-sum_j V_j F_ij r^2` is below `0.85 D`).
+//!
+//! Cost: one sweep over the neighbour pairs per rate evaluation (about 30
+//! flops per pair), one more per step for shifting.
+use rayon::prelude::*;
+
+use crate::core::neighbours::{CellList, NeighbourList};
+use crate::core::sph_kernels::FixedKernel;
+
+/// Constants of the rates.
+#[derive(Debug, Clone, Copy)]
+pub struct Physics<const D: usize> {
+    /// Particle mass.
+    pub m: f64,
+    /// Reference density.
+    pub rho0: f64,
+    /// Speed of sound.
+    pub c0: f64,
+    /// Kinematic viscosity.
+    pub nu: f64,
+    /// Monaghan artificial viscosity coefficient.
+    pub alpha: f64,
+    /// Density diffusion coefficient (0: off).
+    pub delta: f64,
+    /// Body acceleration.
+    pub g: [f64; D],
+}
+
+/// What a rate evaluation reads.
+pub struct State<'a, const D: usize> {
+    /// Positions.
+    pub pos: &'a [Vec<f64>; D],
+    /// Velocities.
+    pub vel: &'a [Vec<f64>; D],
+    /// No-slip velocities (walls) / velocities (fluid).
+    pub vw: &'a [Vec<f64>; D],
+    /// Densities (walls: extrapolated).
+    pub rho: &'a [f64],
+    /// Pressures (walls: extrapolated).
+    pub p: &'a [f64],
+    /// 1 for walls.
+    pub kind: &'a [u32],
+    /// Neighbours.
+    pub nl: &'a NeighbourList,
+    /// Cells (minimum image).
+    pub cells: &'a CellList<D>,
+    /// Kernel.
+    pub kernel: FixedKernel,
+}
+
+/// Writes `dv/dt` into `acc` and `drho/dt` into `drho` (zero for walls).
+/// Returns the largest |acceleration| over the fluid.
+pub fn rates<const D: usize>(
+    s: &State<D>,
+    ph: &Physics<D>,
+    acc: &mut [[f64; D]],
+    drho: &mut [f64],
+) -> f64 {
+    let h = s.kernel.h();
+    let eps = 0.01 * h * h;
+    let point = |i: usize| -> [f64; D] { std::array::from_fn(|a| s.pos[a][i]) };
+    let vel = |i: usize| -> [f64; D] { std::array::from_fn(|a| s.vel[a][i]) };
+    let velw = |i: usize| -> [f64; D] { std::array::from_fn(|a| s.vw[a][i]) };
+    drho.par_iter_mut()
+        .zip(acc.par_iter_mut())
+        .enumerate()
+        .map(|(i, (dr, acc))| {
+            if s.kind[i] != 0 {
+                *dr = 0.0;
+                *acc = [0.0; D];
+                return 0.0;
+            }
+            let (xi, vi) = (point(i), vel(i));
+            let (ri, pi) = (s.rho[i], s.p[i]);
+            let pri = pi / (ri * ri);
+            let mut a = ph.g;
+            let mut d = 0.0;
+            let mut diff = 0.0;
+            for &j in s.nl.of(i) {
+                let j = j as usize;
+                let dx = s.cells.delta(&xi, &point(j));
+                let r2: f64 = dx.iter().map(|x| x * x).sum();
+                let r = r2.sqrt();
+                let (_, f) = s.kernel.w_and_grad(r);
+                if f == 0.0 {
+                    continue;
+                }
+                let wall = s.kind[j] != 0;
+                let vj = vel(j);
+                let (rj, pj) = (s.rho[j], s.p[j]);
+                let mut vdotg = 0.0;
+                let mut vdx = 0.0;
+                for k in 0..D {
+                    let vij = vi[k] - vj[k];
+                    vdotg += vij * f * dx[k];
+                    vdx += vij * dx[k];
+                }
+                d += ph.m * vdotg;
+                if !wall && ph.delta > 0.0 {
+                    let gdx: f64 = (0..D).map(|k| ph.g[k] * -dx[k]).sum();
+                    let drh = rj - ri - ph.rho0 * gdx / (ph.c0 * ph.c0);
+                    diff += ph.m / rj * 2.0 * drh * (-f);
+                }
+                let mut press = -ph.m * (pri + pj / (rj * rj)) * f;
+                if ph.alpha > 0.0 && vdx < 0.0 {
+                    let mu = h * vdx / (r2 + eps);
+                    let pi_ij = -ph.alpha * ph.c0 * mu / (0.5 * (ri + rj));
+                    press -= ph.m * pi_ij * f;
+                }
+                let visc = ph.m * ph.nu * (ri + rj) / (ri * rj) * f * r2 / (r2 + eps);
+                let vwj = if wall { velw(j) } else { vj };
+                for k in 0..D {
+                    a[k] += press * dx[k] + visc * (vi[k] - vwj[k]);
+                }
+            }
+            *dr = d + ph.delta * h * ph.c0 * diff;
+            *acc = a;
+            a.iter().map(|x| x * x).sum::<f64>()
+        })
+        .reduce(|| 0.0, f64::max)
+        .sqrt()
+}
+
+/// Particle shifting displacements `dr` (zero for walls and near the free
+/// surface); `dt` is the step just taken and `dx` the particle spacing.
+pub fn shifting<const D: usize>(
+    s: &State<D>,
+    ph: &Physics<D>,
+    coeff: f64,
+    dt: f64,
+    dx_lattice: f64,
+    dr: &mut [[f64; D]],
+) {
+    let h = s.kernel.h();
+    let w_dx = s.kernel.w(dx_lattice);
+    let point = |i: usize| -> [f64; D] { std::array::from_fn(|a| s.pos[a][i]) };
+    let limit = 0.1 * dx_lattice;
+    dr.par_iter_mut().enumerate().for_each(|(i, out)| {
+        *out = [0.0; D];
+        if s.kind[i] != 0 {
+            return;
+        }
+        let xi = point(i);
+        let speed = (0..D)
+            .map(|k| s.vel[k][i] * s.vel[k][i])
+            .sum::<f64>()
+            .sqrt();
+        let mut grad = [0.0; D];
+        let mut divr = 0.0;
+        for &j in s.nl.of(i) {
+            let j = j as usize;
+            let d = s.cells.delta(&xi, &point(j));
+            let r2: f64 = d.iter().map(|x| x * x).sum();
+            let (w, f) = s.kernel.w_and_grad(r2.sqrt());
+            let vj = ph.m / s.rho[j];
+            let q = w / w_dx;
+            let corr = 1.0 + 0.2 * q * q * q * q;
+            for k in 0..D {
+                grad[k] += vj * corr * f * d[k];
+            }
+            divr -= vj * f * r2;
+        }
+        if divr < 0.85 * D as f64 {
+            return;
+        }
+        let scale = coeff * h * speed * dt;
+        let mut v: [f64; D] = std::array::from_fn(|k| -scale * grad[k]);
+        let len = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        if len > limit {
+            for x in &mut v {
+                *x *= limit / len;
+            }
+        }
+        *out = v;
+    });
+}
