@@ -389,3 +389,66 @@ async fn oversized_scenes_are_refused_before_they_allocate() {
     assert_eq!(listed.jobs.len(), 1, "refused scenes are not stored");
     server.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_solver_family_runs_through_the_server() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path(), 1).await;
+    let mut client = server.client().await;
+    let lamb = std::fs::read_to_string("scenes/lamb_oseen.toml")
+        .unwrap()
+        .replace("end = 4.0", "end = 1.0");
+    let zalesak = std::fs::read_to_string("scenes/zalesak_disk.toml")
+        .unwrap()
+        .replace("h = 0.01", "h = 0.04")
+        .replace("end = 1.0", "end = 0.25");
+    let dam = std::fs::read_to_string("scenes/dam_break_2d.toml")
+        .unwrap()
+        .replace("h = 0.04", "h = 0.1")
+        .replace("end = 1.2", "end = 0.1");
+    let sod = std::fs::read_to_string("scenes/sod_shock_tube.toml")
+        .unwrap()
+        .replace("h = 0.00078125", "h = 0.003125")
+        .replace("end = 0.2", "end = 0.02");
+    for (scene, grid, key) in [
+        (lamb, Some("omega"), "error_l2"),
+        (zalesak, Some("phi"), "area_change"),
+        (dam, None, "front"),
+        (sod, None, "mass"),
+    ] {
+        let job = submit(&mut client, &scene).await;
+        let done = wait_for(&mut client, &job.id, 120, is_terminal).await;
+        assert_eq!(
+            done.state,
+            v1::JobState::Succeeded as i32,
+            "{} failed: {}",
+            done.solver,
+            done.error
+        );
+        let contents = read_log(&download(&mut client, &job.id).await).unwrap();
+        assert!(
+            contents.complete && contents.frames.len() >= 2,
+            "{}",
+            done.solver
+        );
+        let last = contents.diagnostics.last().unwrap();
+        assert!(
+            last[key].as_f64().is_some(),
+            "{}: no {key} in {last}",
+            done.solver
+        );
+        if let Some(name) = grid {
+            let g = contents
+                .grids
+                .last()
+                .unwrap_or_else(|| panic!("{}: no /grid/{name}", done.solver));
+            assert_eq!(g.name, name);
+            assert_eq!(g.values.len(), g.nx * g.ny);
+        }
+        if done.solver == "vortex2d" {
+            let e = last["error_l2"].as_f64().unwrap();
+            assert!(e < 0.02, "Lamb-Oseen error_l2 {e} at h = 0.125");
+        }
+    }
+    server.stop().await;
+}
