@@ -542,12 +542,19 @@ impl Solver for Vortex2d {
 
     fn diagnostics(&self) -> Diagnostics {
         let mut d = Diagnostics::default();
-        let energy_and = {
+        let (energy_and, fast) = {
             let mut inner = self.lock();
-            inner
+            let d = inner
                 .diagnostics_with_energy()
-                .unwrap_or_else(|_| inner.diagnostics())
+                .unwrap_or_else(|_| inner.diagnostics());
+            (d, inner.fast_stats())
         };
+        if let Some(f) = fast {
+            d.count("tree_depth", f.depth as u64)
+                .count("tree_leaves", f.leaves as u64)
+                .count("expansion_order", f.order as u64)
+                .count("near_pairs", f.near_pairs as u64);
+        }
         d.num("circulation", energy_and.circulation)
             .num(
                 "circulation_drift",
@@ -654,11 +661,11 @@ mod tests {
             );
             let (outcome, frames) = run_to_end(&s, &["omega", "u"]);
             assert_eq!(outcome, Outcome::Completed, "{velocity}");
-            frames.last().unwrap().0.clone()
+            frames.last().unwrap().clone()
         };
-        let direct = omega("direct");
+        let direct = omega("direct").0;
         for fast in ["fmm", "treecode"] {
-            let f = omega(fast);
+            let (f, d) = omega(fast);
             assert_eq!(
                 f.len(),
                 direct.len(),
@@ -680,6 +687,12 @@ mod tests {
             assert!(
                 du <= 1e-7 * umax,
                 "{fast}: max velocity difference {du:e} against max|u| {umax:e}"
+            );
+            let depth = d.get("tree_depth").unwrap();
+            let order = d.get("expansion_order").unwrap();
+            assert!(
+                depth >= 1.0 && order >= 10.0,
+                "{fast}: depth {depth}, order {order}"
             );
         }
     }

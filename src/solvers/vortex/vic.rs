@@ -593,7 +593,22 @@ struct RhsEngine {
     /// Fast summation plans (built on first use, reused between calls).
     fmm: Option<Fmm2d>,
     treecode: Option<Treecode2d>,
+    /// Tree depth, leaves and expansion order of the last fast summation.
+    fast_stats: Option<FastStats>,
     timings: PhaseTimings,
+}
+
+/// What the last fast summation (FMM or treecode) did.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FastStats {
+    /// Deepest tree level (root = 0).
+    pub depth: usize,
+    /// Leaf boxes.
+    pub leaves: usize,
+    /// Expansion order (terms).
+    pub order: usize,
+    /// Near-field pairs summed directly.
+    pub near_pairs: usize,
 }
 
 impl RhsEngine {
@@ -614,6 +629,7 @@ impl RhsEngine {
             grad: Default::default(),
             fmm: None,
             treecode: None,
+            fast_stats: None,
             timings: PhaseTimings::default(),
         }
     }
@@ -784,10 +800,16 @@ impl RhsEngine {
                         .get_or_insert_with(|| Fmm2d::new(params))
                         .evaluate(x, y, gamma, u, v)
                 };
-                result.map_err(|_| GuardFailure::NonFinite {
+                let stats = result.map_err(|_| GuardFailure::NonFinite {
                     step,
                     quantity: "particle position or circulation",
                 })?;
+                self.fast_stats = Some(FastStats {
+                    depth: stats.depth,
+                    leaves: stats.leaves,
+                    order: stats.order,
+                    near_pairs: stats.near_pairs,
+                });
                 if want_grad {
                     // The expansions give no gradient: take |grad u| as the
                     // largest particle vorticity max|Gamma| / h^2, twice the
@@ -1027,6 +1049,11 @@ impl VortexSolver2 {
         let mut counts = Vec::new();
         particles_from_nodes(&grid, &sampled.data, cfg.cutoff, &mut counts, &mut out);
         Self::new(cfg, out.x, out.y, out.w)
+    }
+
+    /// Tree depth, leaves and expansion order of the last fast summation.
+    pub fn fast_stats(&self) -> Option<FastStats> {
+        self.engine.fast_stats
     }
 
     /// The configuration.
