@@ -41,6 +41,7 @@
 //! leaves. The plan (tree, lists) lives in [`Fmm2d`] and its buffers are
 //! reused between evaluations; the kernels themselves allocate nothing.
 
+use crate::core::biot_savart::exp_neg;
 use crate::core::quadtree::{Node, QuadTree};
 use rayon::prelude::*;
 use std::f64::consts::PI;
@@ -317,37 +318,6 @@ pub(crate) fn m2p(mp: &[C64], cx: f64, cy: f64, s: f64, x: f64, y: f64) -> C64 {
         acc = acc.mul(t).add(a);
     }
     acc.mul(dz)
-}
-
-/// `exp(x)` for `x <= 0` (clamped below -700), branch free so that the
-/// P2P loop vectorises: Cody-Waite reduction with a two-part ln 2, degree-13
-/// Taylor polynomial, `2^k` assembled in the exponent bits. ~2 ulp.
-#[inline(always)]
-pub(crate) fn exp_neg(x: f64) -> f64 {
-    const LOG2E: f64 = std::f64::consts::LOG2_E;
-    const MAGIC: f64 = 6_755_399_441_055_744.0; // 1.5 * 2^52
-    const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000);
-    const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76);
-    let x = x.clamp(-700.0, 0.0);
-    let t = x * LOG2E + MAGIC;
-    let k = t - MAGIC;
-    let r = (x - k * LN2_HI) - k * LN2_LO;
-    let mut p = 1.0 / 6_227_020_800.0;
-    p = p * r + 1.0 / 479_001_600.0;
-    p = p * r + 1.0 / 39_916_800.0;
-    p = p * r + 1.0 / 3_628_800.0;
-    p = p * r + 1.0 / 362_880.0;
-    p = p * r + 1.0 / 40_320.0;
-    p = p * r + 1.0 / 5_040.0;
-    p = p * r + 1.0 / 720.0;
-    p = p * r + 1.0 / 120.0;
-    p = p * r + 1.0 / 24.0;
-    p = p * r + 1.0 / 6.0;
-    p = p * r + 0.5;
-    p = p * r + 1.0;
-    p = p * r + 1.0;
-    let scale = f64::from_bits(t.to_bits().wrapping_add(1023) << 52);
-    p * scale
 }
 
 /// P2P: adds to the velocities `(u, v)` of targets `(xt, yt)` the exact blob
