@@ -339,13 +339,16 @@ impl Solver for Advect2d {
         let square = self.flow.keeps_unit_square();
         let flow = &*self.flow;
         let (pos, start) = (&self.pos, &self.start);
+        let outside = |x: f64, y: f64| {
+            square && (x < -margin || x > 1.0 + margin || y < -margin || y > 1.0 + margin)
+        };
         // Largest drift of the flow's conserved quantity, as a fraction of h.
         let bad = (0..self.c.len()).into_par_iter().find_any(|&i| {
             let (x, y) = (pos[0][i], pos[1][i]);
             if !(x.is_finite() && y.is_finite()) {
                 return true;
             }
-            if square && (x < -margin || x > 1.0 + margin || y < -margin || y > 1.0 + margin) {
+            if outside(x, y) {
                 return true;
             }
             match (
@@ -360,8 +363,7 @@ impl Solver for Advect2d {
             let (x, y) = (self.pos[0][i], self.pos[1][i]);
             let (check, what) = if !(x.is_finite() && y.is_finite()) {
                 ("non_finite", "is not finite")
-            } else if square && (x < -margin || x > 1.0 + margin || y < -margin || y > 1.0 + margin)
-            {
+            } else if outside(x, y) {
                 ("left_domain", "left the unit square")
             } else {
                 (
