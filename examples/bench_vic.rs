@@ -210,7 +210,7 @@ fn main() {
         sigma: 0.02,
     };
     let (mut du, mut dv) = (vec![0.0; nd], vec![0.0; nd]);
-    let (td, tdc) = best_of(3, || biot_savart_2d(&src, &bx, &by, &mut du, &mut dv));
+    let (td, tdc) = best_of(8, || biot_savart_2d(&src, &bx, &by, &mut du, &mut dv));
     let mut gr = vec![vec![0.0; nd]; 4];
     let (tg, tgc) = best_of(3, || {
         let [a, b, c, d] = &mut gr[..] else {
@@ -228,4 +228,100 @@ fn main() {
         pairs / tg,
         pairs / tgc
     );
+    // Against the machine's floating-point peak, measured here with
+    // independent fused multiply-adds on the widest vectors the CPU has.
+    let peak = measured_peak_flops();
+    let flops = FLOPS_PER_PAIR * pairs / tdc;
+    println!(
+        "  {FLOPS_PER_PAIR} flops per pair: {:.1} GFLOP/s (CPU time) of a measured peak {:.1} GFLOP/s ({} threads, {:?}) = {:.0}% of peak",
+        flops / 1e9,
+        peak / 1e9,
+        rayon::current_num_threads(),
+        partiflow::core::biot_savart::detected_isa(),
+        100.0 * flops / peak
+    );
+}
+
+/// Floating-point operations of one velocity pair interaction as counted in
+/// `core::biot_savart` (dx, dy: 2; r^2 and its scaling: 4; exp: 34; the
+/// kernel factor (1 - e)/a: 2; times Gamma: 1; accumulation: 4), not counting
+/// the small-`a` series branch that the vector code also evaluates.
+const FLOPS_PER_PAIR: f64 = 47.0;
+
+/// Peak double-precision flop rate of all rayon threads on idle cores: each runs chains of
+/// independent FMAs (2 flops each) on 8-lane AVX-512 vectors (4-lane AVX2
+/// where AVX-512 is missing).
+fn measured_peak_flops() -> f64 {
+    use rayon::prelude::*;
+    const ITERS: usize = 200_000_000;
+    let threads = rayon::current_num_threads();
+    // Each thread returns the number of flops per iteration it ran. CPU
+    // time per thread, as for the kernels, so that other processes on a
+    // shared machine do not lower the peak.
+    let c0 = cpu_time();
+    let per_iter: f64 = (0..threads)
+        .into_par_iter()
+        .map(|_| fma_chains(ITERS))
+        .sum();
+    per_iter * ITERS as f64 / ((cpu_time() - c0) / threads as f64)
+}
+
+/// Runs `iters` rounds of 12 independent vector FMAs; returns the flops of
+/// one round (0 on CPUs without AVX2/FMA, where no peak is measured).
+fn fma_chains(iters: usize) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: AVX-512F detected.
+            return unsafe { fma_chains_avx512(iters) };
+        }
+        if std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: AVX2/FMA detected.
+            return unsafe { fma_chains_avx2(iters) };
+        }
+    }
+    let _ = iters;
+    0.0
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn fma_chains_avx512(iters: usize) -> f64 {
+    use std::arch::x86_64::*;
+    let a = _mm512_set1_pd(0.999_999);
+    let b = _mm512_set1_pd(1e-7);
+    let mut acc = [_mm512_set1_pd(1.0); 12];
+    for _ in 0..iters {
+        for v in acc.iter_mut() {
+            *v = _mm512_fmadd_pd(*v, a, b);
+        }
+    }
+    let mut s = [0.0f64; 8];
+    let tot = acc
+        .iter()
+        .fold(_mm512_setzero_pd(), |x, y| _mm512_add_pd(x, *y));
+    _mm512_storeu_pd(s.as_mut_ptr(), tot);
+    std::hint::black_box(s);
+    12.0 * 8.0 * 2.0
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn fma_chains_avx2(iters: usize) -> f64 {
+    use std::arch::x86_64::*;
+    let a = _mm256_set1_pd(0.999_999);
+    let b = _mm256_set1_pd(1e-7);
+    let mut acc = [_mm256_set1_pd(1.0); 12];
+    for _ in 0..iters {
+        for v in acc.iter_mut() {
+            *v = _mm256_fmadd_pd(*v, a, b);
+        }
+    }
+    let mut s = [0.0f64; 4];
+    let tot = acc
+        .iter()
+        .fold(_mm256_setzero_pd(), |x, y| _mm256_add_pd(x, *y));
+    _mm256_storeu_pd(s.as_mut_ptr(), tot);
+    std::hint::black_box(s);
+    12.0 * 4.0 * 2.0
 }

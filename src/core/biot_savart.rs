@@ -14,13 +14,14 @@
 //! (one exponential by a branch-free Cody-Waite + degree-13 polynomial
 //! [`exp_neg`], one division; gradients add ~15 flops). The loop over a block
 //! of targets is a straight-line map that LLVM vectorises (sources are
-//! broadcast one at a time), compiled twice: baseline SSE2 and AVX2, chosen
-//! at run time (same IEEE operations, bitwise identical results). Blocks of
+//! broadcast one at a time), compiled three times and chosen at run time:
+//! baseline SSE2 and AVX2 (same IEEE operations, bitwise identical results)
+//! and AVX-512 with fused multiply-adds (agrees to round-off). Blocks of
 //! targets are processed in parallel with rayon. Per-target sums run over
-//! the sources in index order, so results do not depend on the thread count
-//! or the instruction set. Measured with `examples/bench_vic.rs` (N = 1e4,
-//! AVX2): about 5.5e8-6e8 pair interactions per second per core of CPU time
-//! for velocities, 3.7e8 with gradients.
+//! the sources in index order, so results do not depend on the thread
+//! count. Measured with `examples/bench_vic.rs` (N = 1e4), per core of CPU
+//! time: AVX2 about 5.5e8-6e8 pair interactions per second for velocities,
+//! 3.7e8 with gradients; AVX-512 see the benchmark's output.
 
 use crate::core::parallel::for_each_block;
 use std::f64::consts::PI;
@@ -64,6 +65,23 @@ impl Blobs<'_> {
 /// 1.5*2^52 rounding trick. Relative error ~2 ulp over the whole range.
 #[inline(always)]
 pub fn exp_neg(x: f64) -> f64 {
+    exp_neg_with::<false>(x)
+}
+
+/// `a * b + c`, fused into one rounding when `FUSED` (only used where the
+/// CPU has FMA instructions: elsewhere `mul_add` is a slow library call).
+#[inline(always)]
+fn madd<const FUSED: bool>(a: f64, b: f64, c: f64) -> f64 {
+    if FUSED {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
+}
+
+/// [`exp_neg`] with the multiply-adds fused when `FUSED`.
+#[inline(always)]
+fn exp_neg_with<const FUSED: bool>(x: f64) -> f64 {
     const LOG2E: f64 = std::f64::consts::LOG2_E;
     const MAGIC: f64 = 6_755_399_441_055_744.0; // 1.5 * 2^52
                                                 // fdlibm's two-part ln 2: LN2_HI has its low 21 bits zero, so k * LN2_HI
@@ -71,24 +89,30 @@ pub fn exp_neg(x: f64) -> f64 {
     const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000);
     const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76);
     let x = x.clamp(-700.0, 0.0);
-    let t = x * LOG2E + MAGIC;
+    let t = madd::<FUSED>(x, LOG2E, MAGIC);
     let k = t - MAGIC;
     let r = (x - k * LN2_HI) - k * LN2_LO;
     // Horner, coefficients 1/n!.
-    let mut p = 1.0 / 6_227_020_800.0; // 1/13!
-    p = p * r + 1.0 / 479_001_600.0;
-    p = p * r + 1.0 / 39_916_800.0;
-    p = p * r + 1.0 / 3_628_800.0;
-    p = p * r + 1.0 / 362_880.0;
-    p = p * r + 1.0 / 40_320.0;
-    p = p * r + 1.0 / 5_040.0;
-    p = p * r + 1.0 / 720.0;
-    p = p * r + 1.0 / 120.0;
-    p = p * r + 1.0 / 24.0;
-    p = p * r + 1.0 / 6.0;
-    p = p * r + 0.5;
-    p = p * r + 1.0;
-    p = p * r + 1.0;
+    const C: [f64; 14] = [
+        1.0,
+        1.0,
+        0.5,
+        1.0 / 6.0,
+        1.0 / 24.0,
+        1.0 / 120.0,
+        1.0 / 720.0,
+        1.0 / 5_040.0,
+        1.0 / 40_320.0,
+        1.0 / 362_880.0,
+        1.0 / 3_628_800.0,
+        1.0 / 39_916_800.0,
+        1.0 / 479_001_600.0,
+        1.0 / 6_227_020_800.0,
+    ];
+    let mut p = C[13];
+    for c in C[..13].iter().rev() {
+        p = madd::<FUSED>(p, r, *c);
+    }
     // t's low mantissa bits hold k (two's complement offset by 2^51);
     // k + 1023 lies in [13, 1023] here.
     let scale = f64::from_bits(t.to_bits().wrapping_add(1023) << 52);
@@ -97,9 +121,13 @@ pub fn exp_neg(x: f64) -> f64 {
 
 /// `phi(a) = (1 - exp(-a)) / a`, `phi(0) = 1`, given `e = exp(-a)`.
 #[inline(always)]
-fn phi(a: f64, e: f64) -> f64 {
-    let series = 1.0
-        - a * (0.5 - a * (1.0 / 6.0 - a * (1.0 / 24.0 - a * (1.0 / 120.0 - a * (1.0 / 720.0)))));
+fn phi<const FUSED: bool>(a: f64, e: f64) -> f64 {
+    let m = -a;
+    let mut series = 1.0 / 720.0;
+    for c in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5] {
+        series = madd::<FUSED>(series, m, c);
+    }
+    let series = madd::<FUSED>(series, m, 1.0);
     let direct = (1.0 - e) / a;
     if a < PHI_SERIES_BELOW {
         series
@@ -139,7 +167,7 @@ fn dphi(a: f64, e: f64) -> f64 {
 /// Velocity sums of one block of targets: `(au, av) += K(x_t - x_s) Gamma_s`
 /// over all sources, in source order.
 #[inline(always)]
-fn velocity_block(
+fn velocity_block<const FUSED: bool>(
     src: &Blobs,
     inv2s2: f64,
     cg: f64,
@@ -155,10 +183,10 @@ fn velocity_block(
         for k in 0..n {
             let dx = xb[k] - xs;
             let dy = yb[k] - ys;
-            let a = (dx * dx + dy * dy) * inv2s2;
-            let f = g * phi(a, exp_neg(-a));
-            au[k] -= dy * f;
-            av[k] += dx * f;
+            let a = madd::<FUSED>(dx, dx, dy * dy) * inv2s2;
+            let f = g * phi::<FUSED>(a, exp_neg_with::<FUSED>(-a));
+            au[k] = madd::<FUSED>(-dy, f, au[k]);
+            av[k] = madd::<FUSED>(dx, f, av[k]);
         }
     }
 }
@@ -181,13 +209,31 @@ unsafe fn velocity_block_avx2(
     au: &mut [f64],
     av: &mut [f64],
 ) {
-    velocity_block(src, inv2s2, cg, xb, yb, au, av)
+    velocity_block::<false>(src, inv2s2, cg, xb, yb, au, av)
+}
+
+/// [`velocity_block`] compiled for AVX-512 (8 lanes), same IEEE operations.
+///
+/// # Safety
+/// The CPU must support AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn velocity_block_avx512(
+    src: &Blobs,
+    inv2s2: f64,
+    cg: f64,
+    xb: &[f64],
+    yb: &[f64],
+    au: &mut [f64],
+    av: &mut [f64],
+) {
+    velocity_block::<true>(src, inv2s2, cg, xb, yb, au, av)
 }
 
 /// Velocity-and-gradient sums of one block of targets; `acc` holds
 /// `[u, v, du/dx, du/dy, dv/dx, dv/dy]`.
 #[inline(always)]
-fn gradient_block(
+fn gradient_block<const FUSED: bool>(
     src: &Blobs,
     inv2s2: f64,
     cg: f64,
@@ -213,9 +259,9 @@ fn gradient_block(
         for k in 0..n {
             let dx = xb[k] - xs;
             let dy = yb[k] - ys;
-            let a = (dx * dx + dy * dy) * inv2s2;
-            let e = exp_neg(-a);
-            let f = g * phi(a, e);
+            let a = madd::<FUSED>(dx, dx, dy * dy) * inv2s2;
+            let e = exp_neg_with::<FUSED>(-a);
+            let f = g * phi::<FUSED>(a, e);
             let fp = g2 * dphi(a, e);
             a0[k] -= dy * f;
             a1[k] += dx * f;
@@ -241,48 +287,118 @@ unsafe fn gradient_block_avx2(
     yb: &[f64],
     acc: &mut [[f64; TARGET_BLOCK]; 6],
 ) {
-    gradient_block(src, inv2s2, cg, xb, yb, acc)
+    gradient_block::<false>(src, inv2s2, cg, xb, yb, acc)
 }
 
-/// Whether the AVX2 kernels may run (runtime detection; cached by std).
-#[inline]
-fn use_avx2() -> bool {
+/// [`gradient_block`] compiled for AVX-512 (see [`velocity_block_avx512`]).
+///
+/// # Safety
+/// The CPU must support AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn gradient_block_avx512(
+    src: &Blobs,
+    inv2s2: f64,
+    cg: f64,
+    xb: &[f64],
+    yb: &[f64],
+    acc: &mut [[f64; TARGET_BLOCK]; 6],
+) {
+    gradient_block::<true>(src, inv2s2, cg, xb, yb, acc)
+}
+
+/// Vector instruction set the pair kernels run with.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Isa {
+    /// SSE2, 2 lanes (every x86-64 CPU; the only choice elsewhere).
+    Baseline,
+    /// AVX2, 4 lanes.
+    Avx2,
+    /// AVX-512F with FMA, 8 lanes, multiply-adds fused (results differ
+    /// from the other two in the last bits).
+    Avx512,
+}
+
+/// The widest instruction set this CPU supports (runtime detection, cached
+/// by std).
+pub fn detected_isa() -> Isa {
     #[cfg(target_arch = "x86_64")]
     {
-        std::arch::is_x86_feature_detected!("avx2")
+        if std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("fma")
+        {
+            return Isa::Avx512;
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            return Isa::Avx2;
+        }
     }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
+    Isa::Baseline
+}
+
+/// [`velocity_block`] with the instruction set `isa` (which must be
+/// supported: it comes from [`detected_isa`] or is `Baseline`).
+#[inline]
+#[allow(clippy::too_many_arguments)]
+fn velocity_block_with(
+    isa: Isa,
+    src: &Blobs,
+    inv2s2: f64,
+    cg: f64,
+    xb: &[f64],
+    yb: &[f64],
+    au: &mut [f64],
+    av: &mut [f64],
+) {
+    match isa {
+        // SAFETY: `isa` was detected at run time.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { velocity_block_avx512(src, inv2s2, cg, xb, yb, au, av) },
+        // SAFETY: as above.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { velocity_block_avx2(src, inv2s2, cg, xb, yb, au, av) },
+        _ => velocity_block::<false>(src, inv2s2, cg, xb, yb, au, av),
+    }
+}
+
+/// [`gradient_block`] with the instruction set `isa` (see
+/// [`velocity_block_with`]).
+#[inline]
+fn gradient_block_with(
+    isa: Isa,
+    src: &Blobs,
+    inv2s2: f64,
+    cg: f64,
+    xb: &[f64],
+    yb: &[f64],
+    acc: &mut [[f64; TARGET_BLOCK]; 6],
+) {
+    match isa {
+        // SAFETY: `isa` was detected at run time.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { gradient_block_avx512(src, inv2s2, cg, xb, yb, acc) },
+        // SAFETY: as above.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { gradient_block_avx2(src, inv2s2, cg, xb, yb, acc) },
+        _ => gradient_block::<false>(src, inv2s2, cg, xb, yb, acc),
     }
 }
 
 /// Velocity induced by `src` at the targets `(xt, yt)` (overwrites `u`, `v`).
-/// Uses AVX2 when the CPU has it (detected at run time), else SSE2.
+/// Uses AVX-512 or AVX2 when the CPU has it (detected at run time), else SSE2.
 pub fn biot_savart_2d(src: &Blobs, xt: &[f64], yt: &[f64], u: &mut [f64], v: &mut [f64]) {
     src.check();
     assert!(xt.len() == yt.len() && xt.len() == u.len() && xt.len() == v.len());
     let inv2s2 = 1.0 / (2.0 * src.sigma * src.sigma);
     let cg = inv2s2 / (2.0 * PI);
-    let avx2 = use_avx2();
+    let isa = detected_isa();
     for_each_block([u, v], TARGET_BLOCK, &|start, [ub, vb]| {
         let n = ub.len();
         let xb = &xt[start..start + n];
         let yb = &yt[start..start + n];
         let mut au = [0.0f64; TARGET_BLOCK];
         let mut av = [0.0f64; TARGET_BLOCK];
-        #[cfg(target_arch = "x86_64")]
-        if avx2 {
-            // SAFETY: AVX2 support was detected at run time.
-            unsafe { velocity_block_avx2(src, inv2s2, cg, xb, yb, &mut au, &mut av) };
-        } else {
-            velocity_block(src, inv2s2, cg, xb, yb, &mut au, &mut av);
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            let _ = avx2;
-            velocity_block(src, inv2s2, cg, xb, yb, &mut au, &mut av);
-        }
+        velocity_block_with(isa, src, inv2s2, cg, xb, yb, &mut au, &mut av);
         ub.copy_from_slice(&au[..n]);
         vb.copy_from_slice(&av[..n]);
     });
@@ -302,24 +418,13 @@ pub fn biot_savart_2d_with_gradient(
     assert!(xt.len() == yt.len() && xt.len() == u.len());
     let inv2s2 = 1.0 / (2.0 * src.sigma * src.sigma);
     let cg = inv2s2 / (2.0 * PI);
-    let avx2 = use_avx2();
+    let isa = detected_isa();
     for_each_block([u, v, g0, g1, g2, g3], TARGET_BLOCK, &|start, out| {
         let n = out[0].len();
         let xb = &xt[start..start + n];
         let yb = &yt[start..start + n];
         let mut acc = [[0.0f64; TARGET_BLOCK]; 6];
-        #[cfg(target_arch = "x86_64")]
-        if avx2 {
-            // SAFETY: AVX2 support was detected at run time.
-            unsafe { gradient_block_avx2(src, inv2s2, cg, xb, yb, &mut acc) };
-        } else {
-            gradient_block(src, inv2s2, cg, xb, yb, &mut acc);
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            let _ = avx2;
-            gradient_block(src, inv2s2, cg, xb, yb, &mut acc);
-        }
+        gradient_block_with(isa, src, inv2s2, cg, xb, yb, &mut acc);
         for (o, a) in out.into_iter().zip(acc.iter()) {
             o.copy_from_slice(&a[..n]);
         }
@@ -418,9 +523,10 @@ mod tests {
         assert_eq!((a[0], b[0]), (0.0, 0.0));
     }
 
-    /// The AVX2 and baseline kernels perform the same IEEE operations.
+    /// The AVX2 and baseline kernels perform the same IEEE operations; the
+    /// AVX-512 kernel fuses multiply-adds and agrees to round-off.
     #[test]
-    fn avx2_and_baseline_kernels_are_bitwise_identical() {
+    fn vector_kernels_match_the_baseline() {
         let mut r = SplitMix64::new(23);
         let n = 300;
         let x: Vec<f64> = (0..n).map(|_| r.uniform(-1.0, 1.0)).collect();
@@ -434,20 +540,36 @@ mod tests {
         };
         let (xb, yb) = (&x[..TARGET_BLOCK], &y[..TARGET_BLOCK]);
         let (mut a1, mut b1) = ([0.0; TARGET_BLOCK], [0.0; TARGET_BLOCK]);
-        velocity_block(&src, 50.0, 7.9, xb, yb, &mut a1, &mut b1);
+        velocity_block::<false>(&src, 50.0, 7.9, xb, yb, &mut a1, &mut b1);
         let mut acc1 = [[0.0; TARGET_BLOCK]; 6];
-        gradient_block(&src, 50.0, 7.9, xb, yb, &mut acc1);
+        gradient_block::<false>(&src, 50.0, 7.9, xb, yb, &mut acc1);
         assert_eq!(a1, acc1[0]);
-        #[cfg(target_arch = "x86_64")]
-        if use_avx2() {
+        let isa = detected_isa();
+        if isa != Isa::Baseline {
             let (mut a2, mut b2) = ([0.0; TARGET_BLOCK], [0.0; TARGET_BLOCK]);
-            // SAFETY: AVX2 detected.
-            unsafe { velocity_block_avx2(&src, 50.0, 7.9, xb, yb, &mut a2, &mut b2) };
+            velocity_block_with(Isa::Avx2, &src, 50.0, 7.9, xb, yb, &mut a2, &mut b2);
             assert!(a1 == a2 && b1 == b2, "AVX2 velocity differs");
             let mut acc2 = [[0.0; TARGET_BLOCK]; 6];
-            // SAFETY: AVX2 detected.
-            unsafe { gradient_block_avx2(&src, 50.0, 7.9, xb, yb, &mut acc2) };
+            gradient_block_with(Isa::Avx2, &src, 50.0, 7.9, xb, yb, &mut acc2);
             assert!(acc1 == acc2, "AVX2 gradient differs");
+        }
+        if isa == Isa::Avx512 {
+            // Fused multiply-adds round differently: agreement to round-off.
+            let (mut a3, mut b3) = ([0.0; TARGET_BLOCK], [0.0; TARGET_BLOCK]);
+            velocity_block_with(isa, &src, 50.0, 7.9, xb, yb, &mut a3, &mut b3);
+            let mut acc3 = [[0.0; TARGET_BLOCK]; 6];
+            gradient_block_with(isa, &src, 50.0, 7.9, xb, yb, &mut acc3);
+            let scale = a1.iter().chain(&b1).fold(0.0f64, |m, v| m.max(v.abs()));
+            let worst = a1
+                .iter()
+                .zip(&a3)
+                .chain(b1.iter().zip(&b3))
+                .chain(acc1.iter().flatten().zip(acc3.iter().flatten()))
+                .fold(0.0f64, |m, (p, q)| m.max((p - q).abs()));
+            assert!(
+                worst <= 1e-13 * scale,
+                "AVX-512 differs by {worst:e} (scale {scale:e})"
+            );
         }
     }
 
