@@ -79,6 +79,18 @@ fn bench_stability_quick_catches_the_known_failures_and_passes_the_defaults() {
     assert_eq!(class("euler", 0.5), Class::Failed);
     // The vortex method at LCFL 20 (remeshed): the guard fires.
     assert_eq!(class("vic_remeshed", 20.0), Class::Failed);
+    // The vortex method without remeshing, strained by the merger: the
+    // overlap guard fires (at the default LCFL too).
+    assert_eq!(class("vic_no_remesh", 0.5), Class::Failed);
+    let no_remesh = rows
+        .iter()
+        .find(|r| r.method == "vic_no_remesh" && r.value == 0.5)
+        .unwrap();
+    assert!(
+        no_remesh.failure.contains("overlap"),
+        "{}",
+        no_remesh.failure
+    );
     // SPH with a step 20 times its acoustic CFL limit.
     assert_eq!(class("sod", 20.0), Class::Failed);
     for sweep in bench::cases::stability(true) {

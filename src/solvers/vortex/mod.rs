@@ -382,6 +382,7 @@ fn failure_of(g: &GuardFailure) -> Failure {
         GuardFailure::VorticityGrowth { .. } => "vorticity_growth",
         GuardFailure::EnstrophyGrowth { .. } => "enstrophy_growth",
         GuardFailure::ImpulseDrift { .. } => "impulse_drift",
+        GuardFailure::OverlapLost { .. } => "overlap_lost",
         GuardFailure::GridTooLarge { .. } => "grid_too_large",
         GuardFailure::TooManyParticles { .. } => "too_many_particles",
         GuardFailure::ParticlesOutsideGrid { .. } => "particles_outside_grid",
@@ -566,6 +567,9 @@ impl Solver for Vortex2d {
             .num("enstrophy", energy_and.enstrophy)
             .num("max_omega", energy_and.max_vorticity)
             .num("lcfl", self.lcfl_used);
+        if let Some(e) = energy_and.overlap_error {
+            d.num("overlap_error", e);
+        }
         if let Some(e) = energy_and.energy {
             d.num("energy", e);
         }

@@ -73,6 +73,11 @@ use std::time::Instant;
 /// Particles per parallel work unit of the particle updates.
 const PARTICLE_BLOCK: usize = 4096;
 
+/// The overlap guard looks at grid nodes whose deposited circulation is at
+/// least this fraction of the largest (inside the vorticity, away from the
+/// edge of the particle cloud, where the coverage falls to 0 by design).
+const OVERLAP_REGION: f64 = 0.1;
+
 /// Low-storage (2N) third-order Runge-Kutta of Williamson (1980):
 /// `q = a_s q + dt f(x); x = x + b_s q`.
 const RK3_A: [f64; 3] = [0.0, -5.0 / 9.0, -153.0 / 128.0];
@@ -138,6 +143,13 @@ pub struct GuardLimits {
     /// Max `Z(t) / Z(0)` with `Z` the enstrophy (non-increasing for Euler
     /// and Navier-Stokes in 2D, so growth means instability).
     pub max_enstrophy_growth: f64,
+    /// Without remeshing only: max departure from 1 of the particle coverage
+    /// `c(x) = sum_p W((x - x_p) / h)` (M4', 1 on a lattice) on the grid
+    /// nodes where the vorticity lives (`|omega| >= 0.1 max|omega|`). When
+    /// the flow strains the particles apart their blobs stop overlapping
+    /// (the notes, section 2.3.2), holes (`c << 1`) and clumps (`c >> 1`)
+    /// appear, and the vorticity they carry no longer converges.
+    pub max_overlap_error: f64,
     /// Largest grid (nodes) a velocity evaluation may build.
     pub max_grid_nodes: usize,
     /// Largest number of particles.
@@ -151,6 +163,7 @@ impl Default for GuardLimits {
             max_circulation_drift: 1e-6,
             max_vorticity_growth: 1.5,
             max_enstrophy_growth: 1.2,
+            max_overlap_error: 0.5,
             max_grid_nodes: 1 << 24,
             max_particles: 1 << 25,
         }
@@ -399,6 +412,16 @@ pub enum GuardFailure {
         /// The configured limit.
         limit: f64,
     },
+    /// Without remeshing, the particles no longer overlap (see
+    /// [`GuardLimits::max_overlap_error`]).
+    OverlapLost {
+        /// Step count when detected.
+        step: u64,
+        /// `max |c - 1|` where the vorticity lives.
+        error: f64,
+        /// The configured limit.
+        limit: f64,
+    },
     /// Linear or angular impulse (free space) left its exact evolution.
     ImpulseDrift {
         /// Step count when detected.
@@ -470,6 +493,10 @@ impl fmt::Display for GuardFailure {
             Self::ImpulseDrift { step, quantity, relative, limit } => {
                 write!(f, "step {step}: {quantity} impulse drifted by {relative:e} (relative) > {limit:e}")
             }
+            Self::OverlapLost { step, error, limit } => write!(
+                f,
+                "step {step}: the particles lost their overlap: their coverage sum_p W(x - x_p) departs from 1 by {error:.3} (> {limit}) where the vorticity lives; remesh them (method.remesh = true)"
+            ),
             Self::GridTooLarge { step, nodes, limit } => {
                 write!(f, "step {step}: grid of {nodes} nodes exceeds the limit {limit}")
             }
@@ -516,6 +543,10 @@ pub struct Diagnostics {
     /// `1/2 int psi omega` on the grid (kinetic energy in a periodic box;
     /// the finite, conserved pseudo-energy in free space), if computed.
     pub energy: Option<f64>,
+    /// Without remeshing: `max |c - 1|` of the particle coverage where the
+    /// vorticity lives (see [`GuardLimits::max_overlap_error`]), measured
+    /// after each step; `None` with remeshing (0 by construction).
+    pub overlap_error: Option<f64>,
     /// All particle data finite.
     pub finite: bool,
 }
@@ -951,6 +982,10 @@ pub struct VortexSolver2 {
     /// P2M of the particles on this lattice (until they move).
     lattice: Option<GridSpec2>,
     diff_a: Vec<f64>,
+    /// Without remeshing: ones (the particle volume fractions) for the
+    /// coverage P2M, and the last measured overlap error.
+    ones: Vec<f64>,
+    overlap_error: Option<f64>,
     diff_b: Vec<f64>,
     time: f64,
     steps: u64,
@@ -994,6 +1029,8 @@ impl VortexSolver2 {
             spare: ParticleBuffers2::default(),
             lattice: None,
             diff_a: Vec::new(),
+            ones: Vec::new(),
+            overlap_error: None,
             diff_b: Vec::new(),
             time: 0.0,
             steps: 0,
@@ -1009,6 +1046,7 @@ impl VortexSolver2 {
                 enstrophy: 0.0,
                 max_vorticity: 0.0,
                 energy: None,
+                overlap_error: None,
                 finite: true,
             },
             failure: None,
@@ -1265,6 +1303,7 @@ impl VortexSolver2 {
             if let Some(g) = self.cfg.periodic_grid() {
                 wrap_into_box(&g, &mut self.x, &mut self.y);
             }
+            self.overlap_error = Some(self.measure_overlap()?);
             None
         };
         self.engine.timings.remesh += t_remesh.elapsed().as_secs_f64();
@@ -1287,6 +1326,72 @@ impl VortexSolver2 {
             diagnostics,
             timings: std::mem::take(&mut self.engine.timings),
         })
+    }
+
+    /// `max |c - 1|` of the particle coverage `c = sum_p W((x - x_p)/h)`
+    /// over the grid nodes where `|P2M(Gamma)| >= 0.1 max`: two P2Ms
+    /// (16 nodes per particle each) on the covering grid, run after each
+    /// step only when remeshing is off.
+    fn measure_overlap(&mut self) -> Result<f64, GuardFailure> {
+        let cfg = self.cfg;
+        let step = self.steps;
+        if self.x.is_empty() {
+            return Ok(0.0);
+        }
+        let grid = match cfg.periodic_grid() {
+            Some(g) => g,
+            None => GridSpec2::covering(&self.x, &self.y, cfg.h, cfg.margin).ok_or(
+                GuardFailure::NonFinite {
+                    step,
+                    quantity: "particle position",
+                },
+            )?,
+        };
+        if grid.len() > cfg.guard.max_grid_nodes {
+            return Err(GuardFailure::GridTooLarge {
+                step,
+                nodes: grid.len(),
+                limit: cfg.guard.max_grid_nodes,
+            });
+        }
+        let bc = cfg.boundary();
+        self.ones.resize(self.x.len(), 1.0);
+        self.diff_a.resize(grid.len(), 0.0);
+        self.diff_b.resize(grid.len(), 0.0);
+        let p2m = &mut self.engine.p2m;
+        let bad = p2m.p2m_2d_scaled(
+            &grid,
+            bc,
+            &self.x,
+            &self.y,
+            &self.ones,
+            1.0,
+            &mut self.diff_a,
+        ) + p2m.p2m_2d_scaled(
+            &grid,
+            bc,
+            &self.x,
+            &self.y,
+            &self.gamma,
+            1.0,
+            &mut self.diff_b,
+        );
+        if bad > 0 {
+            return Err(GuardFailure::ParticlesOutsideGrid { step, count: bad });
+        }
+        let wmax = self
+            .diff_b
+            .par_iter()
+            .map(|w| w.abs())
+            .reduce(|| 0.0, f64::max);
+        let threshold = OVERLAP_REGION * wmax;
+        Ok(self
+            .diff_a
+            .par_iter()
+            .zip(&self.diff_b)
+            .filter(|(_, w)| w.abs() >= threshold)
+            .map(|(c, _)| (c - 1.0).abs())
+            .reduce(|| 0.0, f64::max))
     }
 
     /// Remeshes now without diffusion (done automatically, with diffusion,
@@ -1447,6 +1552,7 @@ impl VortexSolver2 {
             enstrophy: acc.z * inv_vol,
             max_vorticity: acc.m * inv_vol,
             energy: None,
+            overlap_error: self.overlap_error,
             finite: acc.finite,
         }
     }
@@ -1529,6 +1635,15 @@ impl VortexSolver2 {
                         limit: lim.max_impulse_drift,
                     });
                 }
+            }
+        }
+        if let Some(error) = d.overlap_error {
+            if error > lim.max_overlap_error {
+                return Err(GuardFailure::OverlapLost {
+                    step,
+                    error,
+                    limit: lim.max_overlap_error,
+                });
             }
         }
         if i.max_vorticity > 0.0 {
@@ -1809,7 +1924,8 @@ mod tests {
     /// Without remeshing, the particles of a (steady, inviscid) Lamb-Oseen
     /// vortex are sheared apart by the differential rotation, overlap is lost
     /// and the grid vorticity they represent degrades with time; remeshing
-    /// every step keeps it accurate.
+    /// every step keeps it accurate. The overlap guard (off for the error
+    /// measurement) stops the unremeshed run once the error has grown.
     #[test]
     fn loss_of_overlap_without_remeshing() {
         let circ = 4.0 * PI; // omega_max = 4, core rotation period ~ 3.1
@@ -1817,6 +1933,7 @@ mod tests {
         let run = |remesh: bool| {
             let mut cfg = VortexConfig::free_space(0.125, 0.0);
             cfg.remesh = remesh;
+            cfg.guard.max_overlap_error = f64::INFINITY;
             let mut s = VortexSolver2::from_vorticity(cfg, [-5.0, 5.0, -5.0, 5.0], exact).unwrap();
             let mut errs = Vec::new();
             for steps in [5, 15, 40] {
@@ -1852,6 +1969,37 @@ mod tests {
             without[0] < without[1] && without[1] < without[2] && without[2] > 3.0 * without[0],
             "no-remesh error should grow: {without:?}"
         );
+        // With the default guard the unremeshed run fails as overlap lost.
+        let mut cfg = VortexConfig::free_space(0.125, 0.0);
+        cfg.remesh = false;
+        let mut s = VortexSolver2::from_vorticity(cfg, [-5.0, 5.0, -5.0, 5.0], exact).unwrap();
+        let mut overlap = Vec::new();
+        let failure = loop {
+            match s.step(0.1) {
+                Ok(r) => overlap.push(r.diagnostics.overlap_error.unwrap()),
+                Err(e) => break e,
+            }
+            assert!(
+                s.steps() < 60,
+                "the guard should fire before t = 6: {overlap:?}"
+            );
+        };
+        eprintln!(
+            "overlap guard: {failure} (coverage error per step {})",
+            sci(&overlap)
+        );
+        assert!(
+            matches!(failure, GuardFailure::OverlapLost { step, .. } if step > 5),
+            "{failure}"
+        );
+        // Remeshed, the coverage is not measured (it is 1 by construction).
+        let mut s = VortexSolver2::from_vorticity(
+            VortexConfig::free_space(0.125, 0.0),
+            [-5.0, 5.0, -5.0, 5.0],
+            exact,
+        )
+        .unwrap();
+        assert_eq!(s.step(0.1).unwrap().diagnostics.overlap_error, None);
     }
 
     /// A Lagrangian CFL far above 1 makes RK3 unstable on the vortex's
