@@ -78,27 +78,64 @@ fn zalesak_disk_one_revolution_at_h_001() {
     );
 }
 
-/// The target (h = 1/128: |area change| <= 1%, shape error <= 1 h)
-/// is NOT met yet: this records the measured errors and guards against
-/// regressions beyond them.
-#[test]
-fn single_vortex_at_h_1_128_records_its_errors() {
+/// Runs the single vortex (T = 8) to t = 8 at spacing `h`; returns the
+/// area change, the shape error (in h), the steps and the last cfl.
+fn single_vortex_errors(h: f64) -> (f64, f64, u64, f64) {
     let mut s = build(
         "levelset2d",
         "single_vortex",
-        "[resolution]\nh = 0.0078125\n[time]\nend = 8.0",
+        &format!("[resolution]\nh = {h}\n[time]\nend = 8.0"),
     );
     let (outcome, d, steps) = run_to(&mut s, 8.0);
     assert_eq!(outcome, Outcome::Completed, "{d:?}");
-    let (da, shape) = (d.get("area_change").unwrap(), d.get("shape_error").unwrap());
-    eprintln!(
-        "single vortex T = 8, h = 1/128 ({steps} steps, cfl {:.2}): area change {:.3}%, shape error {shape:.4} h",
+    let (da, shape, cfl) = (
+        d.get("area_change").unwrap(),
+        d.get("shape_error").unwrap(),
         d.get("cfl").unwrap(),
+    );
+    eprintln!(
+        "single vortex T = 8, h = {h} ({steps} steps, cfl {cfl:.2}): area change {:.3}%, shape error {shape:.4} h",
         100.0 * da
     );
+    (da, shape, steps, cfl)
+}
+
+/// The target (h = 1/128: |area change| <= 1%, shape error <= 1 h)
+/// is NOT met: measured +22.2% and 2.45 h (503 steps). The gain comes from
+/// remeshing, not from reinitialisation itself: every step the band is
+/// reinitialised to a distance, whose kink on the medial axis of a thin
+/// filament lies within the M4' stencil of the interface nodes, and M4'
+/// interpolation across that kink biases the remeshed phi, so filaments
+/// stop thinning at about 3 h (a straight strip 2.5 h wide translated back
+/// and forth gains 27% in 40 steps; one 1.5 h wide loses 46%). These bounds
+/// record the measured errors and guard against regressions beyond them.
+#[test]
+fn single_vortex_at_h_1_128_records_its_errors() {
+    let (da, shape, steps, _) = single_vortex_errors(0.0078125);
     assert!(
-        da.abs() <= 0.25 && shape <= 3.0,
+        da.abs() <= 0.23 && shape <= 2.6,
         "single vortex T = 8, h = 1/128 ({steps} steps): area change {:.3}%, shape error {shape:.4} h",
+        100.0 * da
+    );
+}
+
+/// h = 1/256 (measured +3.7%, 1.02 h, 503 steps) must stay better than
+/// h = 1/128 on both errors. Slow in the test profile: run with
+/// `cargo test --release -- --ignored single_vortex_at_h_1_256`.
+#[test]
+#[ignore]
+fn single_vortex_at_h_1_256_records_its_errors() {
+    let (fine_da, fine_shape, steps, _) = single_vortex_errors(0.00390625);
+    assert!(
+        fine_da.abs() <= 0.04 && fine_shape <= 1.1,
+        "single vortex T = 8, h = 1/256 ({steps} steps): area change {:.3}%, shape error {fine_shape:.4} h",
+        100.0 * fine_da
+    );
+    let (da, shape, _, _) = single_vortex_errors(0.0078125);
+    assert!(
+        fine_da.abs() < da.abs() && fine_shape < shape,
+        "h = 1/256 ({:.3}%, {fine_shape:.3} h) is not better than h = 1/128 ({:.3}%, {shape:.3} h)",
+        100.0 * fine_da,
         100.0 * da
     );
 }
