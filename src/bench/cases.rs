@@ -1,6 +1,10 @@
 //! The benchmark tables: which method runs on which reference problem, at
 //! which resolutions. Each family adds its sweeps here.
 use super::{StabilitySweep, Sweep};
+use crate::core::geometry::ellipse_perimeter;
+use crate::core::rng::SplitMix64;
+use crate::solvers::sph::liquid::martin_moyce_deviation;
+use crate::solvers::Diagnostics;
 
 fn advect_scene(preset: &str, h: f64, end: f64, time: &str) -> String {
     format!(
@@ -31,6 +35,7 @@ pub fn accuracy(quick: bool) -> Vec<Sweep> {
             solver: "advect2d",
             method: integrator.to_string(),
             error_key: "error_max",
+            measure: None,
             variable: "lcfl",
             expected_order: Some(order),
             runs: lcfls
@@ -52,6 +57,7 @@ pub fn accuracy(quick: bool) -> Vec<Sweep> {
         solver: "advect2d",
         method: "rk3".to_string(),
         error_key: "error_max",
+        measure: None,
         variable: "lcfl",
         expected_order: Some((2.7, 3.3)),
         runs: lcfls
@@ -82,6 +88,7 @@ pub fn accuracy(quick: bool) -> Vec<Sweep> {
             solver: "vortex2d",
             method: velocity.to_string(),
             error_key: "error_l2",
+            measure: None,
             variable: "h",
             expected_order: Some((1.8, 3.2)),
             runs: hs
@@ -104,6 +111,7 @@ pub fn accuracy(quick: bool) -> Vec<Sweep> {
         solver: "vortex2d",
         method: "vic".to_string(),
         error_key: "error_l2",
+        measure: None,
         variable: "h",
         expected_order: Some((1.8, 2.4)),
         runs: ns
@@ -130,6 +138,7 @@ pub fn accuracy(quick: bool) -> Vec<Sweep> {
         solver: "sph1d",
         method: "monaghan_av".to_string(),
         error_key: "error_l1",
+        measure: None,
         variable: "h",
         expected_order: Some((0.7, 1.3)),
         runs: lefts
@@ -144,31 +153,136 @@ pub fn accuracy(quick: bool) -> Vec<Sweep> {
             })
             .collect(),
     });
-    // levelset2d: Zalesak's disk after one revolution.
-    let lh: &[f64] = if quick {
+    // levelset2d: shape error (in h) of Zalesak's disk after one revolution,
+    // and of the single vortex (LeVeque) reversed at T = 8, whose exact
+    // shape at the end is the initial disk (coarser grids than 1/128 trip
+    // its area-drift guard: thin filaments).
+    let zalesak: &[f64] = if quick {
         &[0.04, 0.02]
     } else {
         &[0.04, 0.02, 0.01]
     };
+    let vortex: &[f64] = if quick {
+        &[1.0 / 128.0]
+    } else {
+        &[1.0 / 128.0, 1.0 / 256.0]
+    };
+    for (case, preset, hs, end) in [
+        ("zalesak_disk", "zalesak_disk", zalesak, 1.0),
+        ("single_vortex_interface", "single_vortex", vortex, 8.0),
+    ] {
+        out.push(Sweep {
+            case,
+            solver: "levelset2d",
+            method: "fast_marching".to_string(),
+            error_key: "shape_error",
+            measure: None,
+            variable: "h",
+            expected_order: None,
+            runs: hs
+                .iter()
+                .map(|&h| {
+                    let scene = format!(
+                        "name = \"bench {case}\"\nsolver = \"levelset2d\"\npreset = \"{preset}\"\n\
+                         [resolution]\nh = {h}\n[time]\nend = {end}\n"
+                    );
+                    (h, format!("T={end}"), scene)
+                })
+                .collect(),
+        });
+    }
+    // levelset2d: arc length of the notes' ellipse (a = 1.5, b = 0.75, off
+    // the grid's axes) through each regularised delta.
+    let eh: &[f64] = if quick {
+        &[0.1, 0.05, 0.025]
+    } else {
+        &[0.2, 0.1, 0.05, 0.025, 0.0125, 0.00625]
+    };
+    for (delta, order) in [("smereka", (1.5, 2.6)), ("cosine", (0.8, 2.6))] {
+        out.push(Sweep {
+            case: "ellipse_arc_length",
+            solver: "levelset2d",
+            method: delta.to_string(),
+            error_key: "arc_length_error",
+            measure: Some(arc_length_error),
+            variable: "h",
+            expected_order: Some(order),
+            runs: eh
+                .iter()
+                .flat_map(|&h| {
+                    // The error of a placement fluctuates with its offset
+                    // from the grid: as in the notes, several seeded random
+                    // centres and orientations per h.
+                    let mut rng = SplitMix64::new(2005);
+                    (0..ELLIPSE_PLACEMENTS)
+                        .map(|_| {
+                            let (cx, cy) = (rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1));
+                            let angle = rng.uniform(0.0, std::f64::consts::PI);
+                            let scene = format!(
+                                "name = \"bench ellipse\"\nsolver = \"levelset2d\"\npreset = \"ellipse\"\n\
+                                 [params]\na = {ELLIPSE_A}\nb = {ELLIPSE_B}\ncenter = [{cx}, {cy}]\nangle = {angle}\n\
+                                 [resolution]\nh = {h}\n[time]\nend = 0.0\n[method]\ndelta = \"{delta}\"\n"
+                            );
+                            (h, format!("center=({cx:.4},{cy:.4}) angle={angle:.4}"), scene)
+                        })
+                        .collect::<Vec<_>>()
+                })
+                .collect(),
+        });
+    }
+    // sph2d: the dam-break surge front against Martin & Moyce (1952), mean
+    // relative deviation over their points (experimental data: no order).
+    let dh: &[f64] = if quick {
+        &[0.125]
+    } else {
+        &[0.125, 0.0625, 0.03125]
+    };
     out.push(Sweep {
-        case: "zalesak_disk",
-        solver: "levelset2d",
-        method: "fast_marching".to_string(),
-        error_key: "shape_error",
+        case: "dam_break_front",
+        solver: "sph2d",
+        method: "wcsph".to_string(),
+        error_key: "front_deviation",
+        measure: Some(front_deviation),
         variable: "h",
         expected_order: None,
-        runs: lh
+        runs: dh
             .iter()
             .map(|&h| {
                 let scene = format!(
-                    "name = \"bench zalesak\"\nsolver = \"levelset2d\"\npreset = \"zalesak_disk\"\n\
-                     [resolution]\nh = {h}\n[time]\nend = 1.0\n"
+                    "name = \"bench dam break\"\nsolver = \"sph2d\"\npreset = \"dam_break\"\n\
+                     [params]\na = 1.0\n[resolution]\nh = {h}\n[method]\npressure = \"wcsph\"\n\
+                     [time]\nend = 0.8\n[output]\nevery = 0.02\n"
                 );
-                (h, String::new(), scene)
+                (h, "a=1".to_string(), scene)
             })
             .collect(),
     });
     out
+}
+
+/// Random placements of the ellipse per resolution.
+const ELLIPSE_PLACEMENTS: usize = 4;
+
+/// Semi-axes of the ellipse case (the notes' test).
+const ELLIPSE_A: f64 = 1.5;
+const ELLIPSE_B: f64 = 0.75;
+
+/// Relative error of the final `interface_length` against the exact
+/// perimeter of the ellipse case.
+fn arc_length_error(frames: &[(f64, Diagnostics)]) -> Option<f64> {
+    let exact = ellipse_perimeter(ELLIPSE_A, ELLIPSE_B);
+    let l = frames.last()?.1.get("interface_length")?;
+    Some((l / exact - 1.0).abs())
+}
+
+/// Mean relative deviation of the `front` history from Martin & Moyce
+/// (column width a = 1, g = 9.81).
+fn front_deviation(frames: &[(f64, Diagnostics)]) -> Option<f64> {
+    let history = frames
+        .iter()
+        .map(|(t, d)| d.get("front").map(|x| (*t, x)))
+        .collect::<Option<Vec<_>>>()?;
+    (history.len() >= 2).then(|| martin_moyce_deviation(&history, 1.0, 9.81))
 }
 
 /// Every stability sweep (`quick`: the small sizes CI runs).
@@ -263,5 +377,70 @@ pub fn stability(quick: bool) -> Vec<StabilitySweep> {
         runs,
         defaults: vec![0.5],
     });
+    // sph2d: the dam break with a fixed step as a multiple of the solver's
+    // own stable step at t = 0 (acoustic CFL, viscous and force limits).
+    // Same multiples as for sph1d.
+    let dh: &[f64] = if quick { &[0.125] } else { &[0.125, 0.0625] };
+    let mut runs = Vec::new();
+    for &h in dh {
+        let base = format!(
+            "name = \"stability dam break\"\nsolver = \"sph2d\"\npreset = \"dam_break\"\n\
+             [resolution]\nh = {h}\n[method]\npressure = \"wcsph\"\n[time]\nend = 0.3\n"
+        );
+        let dt0 = stable_dt_at_start(&base);
+        for &k in multiples {
+            runs.push((k, h, format!("{base}dt = {:e}\n", k * dt0)));
+        }
+    }
+    out.push(StabilitySweep {
+        solver: "sph2d",
+        method: "wcsph".to_string(),
+        knob: "dt_over_limit",
+        error_key: "density_error_p99",
+        bound: 0.03,
+        runs,
+        defaults: vec![0.5],
+    });
+    // levelset2d: Zalesak's disk, one revolution, against the Lagrangian
+    // CFL; with the defaults, with a band too thin for the M4' remeshing
+    // stencil, and without reinitialisation.
+    let zh: &[f64] = if quick { &[0.02] } else { &[0.02, 0.01] };
+    let zl: &[f64] = if quick {
+        &[0.1, 2.5]
+    } else {
+        &[0.05, 0.1, 0.5, 1.0, 2.5]
+    };
+    for (method, extra) in [
+        ("lpls", ""),
+        ("lpls_band2", "band = 2.0\n"),
+        ("lpls_no_reinit", "reinit = \"none\"\n"),
+    ] {
+        let mut runs = Vec::new();
+        for &h in zh {
+            for &c in zl {
+                let scene = format!(
+                    "name = \"stability zalesak\"\nsolver = \"levelset2d\"\npreset = \"zalesak_disk\"\n\
+                     [resolution]\nh = {h}\n[method]\n{extra}[time]\nend = 1.0\nlcfl = {c}\n"
+                );
+                runs.push((c, h, scene));
+            }
+        }
+        out.push(StabilitySweep {
+            solver: "levelset2d",
+            method: method.to_string(),
+            knob: "lcfl",
+            error_key: "shape_error",
+            bound: 0.5,
+            runs,
+            defaults: if method == "lpls" { vec![0.1] } else { vec![] },
+        });
+    }
     out
+}
+
+/// The stable step of a scene at t = 0, from its built solver (the small
+/// benchmark scenes only; NaN if the scene does not validate, which the
+/// run then reports).
+fn stable_dt_at_start(scene: &str) -> f64 {
+    crate::jobs::validate(scene).map_or(f64::NAN, |(_, configured)| configured.build().stable_dt())
 }

@@ -56,8 +56,13 @@ pub struct Sweep {
     pub solver: &'static str,
     /// Method within the family (integrator, velocity method, ...).
     pub method: String,
-    /// Diagnostic read from the final frame as the error.
+    /// Diagnostic read from the final frame as the error (or, with
+    /// `measure`, the name of the error it computes).
     pub error_key: &'static str,
+    /// The error as a function of the run's frames `(t, diagnostics)`, for
+    /// errors that no single frame holds (e.g. a front against measured
+    /// points over time); `None`: the final frame's `error_key`.
+    pub measure: Option<Measure>,
     /// Name of the swept variable (`h`, `lcfl`, `tolerance`).
     pub variable: &'static str,
     /// Expected convergence order range (slope of log error against log variable).
@@ -65,6 +70,9 @@ pub struct Sweep {
     /// The runs: swept value, other knobs as text, and the scene.
     pub runs: Vec<(f64, String, String)>,
 }
+
+/// An error computed from all frames of a run.
+pub type Measure = fn(&[(f64, Diagnostics)]) -> Option<f64>;
 
 /// One timed run of an accuracy sweep.
 #[derive(Debug, Clone, Serialize)]
@@ -114,13 +122,13 @@ impl OrderFit {
     }
 }
 
-/// Keeps only the last frame's diagnostics.
+/// Keeps each frame's time and diagnostics (not its particles).
 #[derive(Default)]
-struct LastDiagnostics(Option<Diagnostics>);
+struct History(Vec<(f64, Diagnostics)>);
 
-impl FrameSink for LastDiagnostics {
-    fn write_frame(&mut self, _frame: &Frame, d: &Diagnostics) -> io::Result<()> {
-        self.0 = Some(d.clone());
+impl FrameSink for History {
+    fn write_frame(&mut self, frame: &Frame, d: &Diagnostics) -> io::Result<()> {
+        self.0.push((frame.t, d.clone()));
         Ok(())
     }
 }
@@ -132,14 +140,16 @@ pub struct RunResult {
     pub outcome: Outcome,
     /// Diagnostics of the last frame.
     pub diagnostics: Diagnostics,
+    /// Time and diagnostics of every frame.
+    pub history: Vec<(f64, Diagnostics)>,
     /// Steps taken.
     pub steps: u64,
     /// Wall-clock seconds, building included.
     pub wall_s: f64,
 }
 
-/// Runs a scene in-process from t = 0 to its end, with frames at 0 and at
-/// the end only.
+/// Runs a scene in-process from t = 0 to its end, with frames at 0, every
+/// `output.every` if the scene sets it, and at the end.
 pub fn run_scene(case: &str, text: &str) -> Result<RunResult, BenchError> {
     let started = Instant::now();
     let (scene, configured) = validate(text).map_err(|error| BenchError::Scene {
@@ -147,12 +157,12 @@ pub fn run_scene(case: &str, text: &str) -> Result<RunResult, BenchError> {
         error,
     })?;
     let plan = Plan {
-        frame_times: crate::scene::frame_times(scene.time.end, None),
+        frame_times: scene.frame_times(),
         dt: scene.time.dt,
         fields: Vec::new(),
     };
     let mut solver = configured.build();
-    let mut sink = LastDiagnostics::default();
+    let mut sink = History::default();
     let report = driver::run(
         solver.as_mut(),
         &plan,
@@ -162,7 +172,8 @@ pub fn run_scene(case: &str, text: &str) -> Result<RunResult, BenchError> {
     )?;
     Ok(RunResult {
         outcome: report.outcome,
-        diagnostics: sink.0.unwrap_or_default(),
+        diagnostics: sink.0.last().map(|f| f.1.clone()).unwrap_or_default(),
+        history: sink.0,
         steps: report.steps,
         wall_s: started.elapsed().as_secs_f64(),
     })
@@ -201,8 +212,11 @@ pub fn accuracy(
         let mut errs = Vec::new();
         for (value, knobs, scene) in &sweep.runs {
             let r = run_scene(sweep.case, scene)?;
-            let error = match r.outcome {
-                Outcome::Completed => r.diagnostics.get(sweep.error_key).unwrap_or(f64::NAN),
+            let error = match (&r.outcome, sweep.measure) {
+                (Outcome::Completed, None) => {
+                    r.diagnostics.get(sweep.error_key).unwrap_or(f64::NAN)
+                }
+                (Outcome::Completed, Some(m)) => m(&r.history).unwrap_or(f64::NAN),
                 _ => f64::NAN,
             };
             let row = AccuracyRow {

@@ -252,51 +252,8 @@ pub fn enclosed_measure(kind: DeltaKind, n: [usize; 3], h: f64, phi: &[f64]) -> 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::core::geometry::{ellipse_distance, ellipse_perimeter};
     use crate::core::rng::SplitMix64;
-
-    /// Perimeter of an ellipse by the Gauss-Kummer series (exact to 1e-15
-    /// for the aspect ratios used here).
-    pub(crate) fn ellipse_perimeter(a: f64, b: f64) -> f64 {
-        let q = ((a - b) / (a + b)).powi(2);
-        let (mut term, mut sum) = (1.0, 1.0);
-        for k in 1..60 {
-            let c = (0.5 - (k as f64 - 1.0)) / k as f64; // binom(1/2, k) ratio
-            term *= c * c * q;
-            sum += term;
-        }
-        PI * (a + b) * sum
-    }
-
-    /// Signed distance to the ellipse `x^2/a^2 + y^2/b^2 = 1` (a >= b), by
-    /// Newton's method on the closest-point parameter (Eberly).
-    pub(crate) fn ellipse_distance(a: f64, b: f64, x: f64, y: f64) -> f64 {
-        let (px, py) = (x.abs(), y.abs());
-        // Closest point (a cos t, b sin t), t in [0, pi/2]: coarse scan,
-        // then Newton on f(t) = (p - e(t)) . e'(t).
-        let dist2 = |t: f64| (px - a * t.cos()).powi(2) + (py - b * t.sin()).powi(2);
-        let mut t = (0..=64)
-            .map(|k| k as f64 * PI / 128.0)
-            .min_by(|&u, &v| dist2(u).total_cmp(&dist2(v)))
-            .expect("non-empty scan");
-        for _ in 0..40 {
-            let (s, c) = t.sin_cos();
-            let (ex, ey) = (a * c, b * s);
-            let f = (px - ex) * (-a * s) + (py - ey) * (b * c);
-            let df = -(a * s) * (a * s) - (b * c) * (b * c) - (px - ex) * a * c - (py - ey) * b * s;
-            let dt = f / df;
-            t = (t - dt).clamp(0.0, PI / 2.0);
-            if dt.abs() < 1e-15 {
-                break;
-            }
-        }
-        let (s, c) = t.sin_cos();
-        let d = (px - a * c).hypot(py - b * s);
-        if (px / a).powi(2) + (py / b).powi(2) < 1.0 {
-            -d
-        } else {
-            d
-        }
-    }
 
     #[test]
     fn ellipse_distance_and_perimeter_are_exact() {

@@ -74,6 +74,53 @@ pub fn normals_and_curvature(n: [usize; 3], h: f64, phi: &[f64], outs: [&mut [f6
     });
 }
 
+/// Perimeter of the ellipse of semi-axes `a`, `b` by the Gauss-Kummer
+/// series in `((a - b)/(a + b))^2` (60 terms: exact to round-off for axis
+/// ratios up to 10).
+pub fn ellipse_perimeter(a: f64, b: f64) -> f64 {
+    let q = ((a - b) / (a + b)).powi(2);
+    let (mut term, mut sum) = (1.0, 1.0);
+    for k in 1..60 {
+        let c = (0.5 - (k as f64 - 1.0)) / k as f64; // binom(1/2, k) ratio
+        term *= c * c * q;
+        sum += term;
+    }
+    std::f64::consts::PI * (a + b) * sum
+}
+
+/// Signed distance to the ellipse `x^2/a^2 + y^2/b^2 = 1` (negative
+/// inside), by Newton's method on the closest-point parameter (Eberly): a
+/// 65-point scan of the quarter ellipse, then Newton to 1e-15.
+pub fn ellipse_distance(a: f64, b: f64, x: f64, y: f64) -> f64 {
+    use std::f64::consts::PI;
+    let (px, py) = (x.abs(), y.abs());
+    // Closest point (a cos t, b sin t), t in [0, pi/2]: coarse scan,
+    // then Newton on f(t) = (p - e(t)) . e'(t).
+    let dist2 = |t: f64| (px - a * t.cos()).powi(2) + (py - b * t.sin()).powi(2);
+    let mut t = (0..=64)
+        .map(|k| k as f64 * PI / 128.0)
+        .min_by(|&u, &v| dist2(u).total_cmp(&dist2(v)))
+        .expect("non-empty scan");
+    for _ in 0..40 {
+        let (s, c) = t.sin_cos();
+        let (ex, ey) = (a * c, b * s);
+        let f = (px - ex) * (-a * s) + (py - ey) * (b * c);
+        let df = -(a * s) * (a * s) - (b * c) * (b * c) - (px - ex) * a * c - (py - ey) * b * s;
+        let dt = f / df;
+        t = (t - dt).clamp(0.0, PI / 2.0);
+        if dt.abs() < 1e-15 {
+            break;
+        }
+    }
+    let (s, c) = t.sin_cos();
+    let d = (px - a * c).hypot(py - b * s);
+    if (px / a).powi(2) + (py / b).powi(2) < 1.0 {
+        -d
+    } else {
+        d
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

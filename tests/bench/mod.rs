@@ -91,6 +91,12 @@ fn bench_stability_quick_catches_the_known_failures_and_passes_the_defaults() {
         "{}",
         no_remesh.failure
     );
+    // SPH liquid with a step 20 times its stable limit.
+    assert_eq!(class("wcsph", 20.0), Class::Failed);
+    // Level sets with a band too thin for the remeshing stencil, or without
+    // reinitialisation: the support guard fires.
+    assert_eq!(class("lpls_band2", 0.1), Class::Failed);
+    assert_eq!(class("lpls_no_reinit", 0.1), Class::Failed);
     // SPH with a step 20 times its acoustic CFL limit.
     assert_eq!(class("sod", 20.0), Class::Failed);
     for sweep in bench::cases::stability(true) {

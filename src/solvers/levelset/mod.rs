@@ -31,7 +31,7 @@ use super::advection::flows::{norm2, Flow2d, SingleVortex, SolidRotation};
 use super::advection::flows3d::{EnrightDeformation, Flow3d};
 use super::{select_fields, Configured, Diagnostics, Estimate, Failure, Frame, GridField, Solver};
 use crate::core::delta::{enclosed_measure, interface_measure, DeltaKind};
-use crate::core::geometry::normals_and_curvature;
+use crate::core::geometry::{ellipse_distance, normals_and_curvature};
 use crate::core::grid::{GridSpec2, GridSpec3};
 use crate::core::integrators::{Integrator, LowStorageRk};
 use crate::core::interpolation::{m2p_2d, Boundary, P2m};
@@ -93,9 +93,15 @@ enum Shape {
 }
 
 impl Shape {
-    /// A level-set function of the shape (signed distance for disks and
-    /// spheres, CSG of distances for Zalesak's disk, the algebraic function
-    /// for the ellipse: reinitialisation makes it a distance).
+    /// Whether [`Shape::phi`] is an exact signed distance (no initial
+    /// reinitialisation needed, none of its error added).
+    fn is_distance(&self) -> bool {
+        !matches!(self, Shape::Zalesak { .. })
+    }
+
+    /// A level-set function of the shape: the signed distance for
+    /// ellipses, disks and spheres, a CSG of distances for Zalesak's disk
+    /// (the initial reinitialisation makes it a distance).
     fn phi(&self, p: [f64; 3]) -> f64 {
         match *self {
             Shape::Ellipse {
@@ -107,8 +113,7 @@ impl Shape {
                 let (s, c) = angle.sin_cos();
                 let (x, y) = (p[0] - center[0], p[1] - center[1]);
                 let (u, v) = (c * x + s * y, -s * x + c * y);
-                // |grad| = 1 on the curve up to the axis ratio: scale by b.
-                b * (((u / a).powi(2) + (v / b).powi(2)).sqrt() - 1.0)
+                ellipse_distance(a, b, u, v)
             }
             Shape::Zalesak {
                 center,
@@ -582,7 +587,9 @@ impl LevelSet {
             geometry_valid: false,
             config,
         };
-        s.reinitialise(ReinitMethod::FastMarching, InterfaceInit::Crossings);
+        if !s.config.shape.is_distance() {
+            s.reinitialise(ReinitMethod::FastMarching, InterfaceInit::Crossings);
+        }
         s.emit();
         s.area0 = s.area();
         s
