@@ -401,6 +401,43 @@ pub fn stability(quick: bool) -> Vec<StabilitySweep> {
         runs,
         defaults: vec![0.5],
     });
+    // sph2d: Taylor-Green (periodic, Re 100) with its remedies (density
+    // diffusion, particle shifting) on and off, against the acoustic CFL
+    // number: without them the particles clump (tensile instability) and
+    // the density guard fires.
+    let tgh: &[f64] = if quick {
+        &[1.0 / 32.0]
+    } else {
+        &[1.0 / 32.0, 1.0 / 50.0]
+    };
+    let tgc: &[f64] = if quick { &[0.25] } else { &[0.1, 0.25, 0.5] };
+    for remedies in [true, false] {
+        let mut runs = Vec::new();
+        for &h in tgh {
+            for &c in tgc {
+                let scene = format!(
+                    "name = \"stability taylor green\"\nsolver = \"sph2d\"\npreset = \"taylor_green\"\n\
+                     [resolution]\nh = {h}\n[method]\ncfl = {c}\ndensity_diffusion = {remedies}\n\
+                     shifting = {remedies}\n[time]\nend = 1.0\n"
+                );
+                runs.push((c, h, scene));
+            }
+        }
+        out.push(StabilitySweep {
+            solver: "sph2d",
+            method: if remedies {
+                "taylor_green_remedies"
+            } else {
+                "taylor_green_no_remedies"
+            }
+            .to_string(),
+            knob: "cfl",
+            error_key: "error_l2",
+            bound: 0.05,
+            runs,
+            defaults: if remedies { vec![0.25] } else { vec![] },
+        });
+    }
     // levelset2d: Zalesak's disk, one revolution, against the Lagrangian
     // CFL; with the defaults, with a band too thin for the M4' remeshing
     // stencil, and without reinitialisation.

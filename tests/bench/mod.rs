@@ -91,6 +91,8 @@ fn bench_stability_quick_catches_the_known_failures_and_passes_the_defaults() {
         "{}",
         no_remesh.failure
     );
+    // SPH Taylor-Green without density diffusion and shifting: clumping.
+    assert_eq!(class("taylor_green_no_remedies", 0.25), Class::Failed);
     // SPH liquid with a step 20 times its stable limit.
     assert_eq!(class("wcsph", 20.0), Class::Failed);
     // Level sets with a band too thin for the remeshing stencil, or without
