@@ -89,6 +89,33 @@ pub fn pareto_front(points: &[(f64, f64)]) -> Vec<usize> {
         .collect()
 }
 
+/// The line of one method: where several runs share a swept value (e.g.
+/// random placements at one h), the mean of their errors and of `x`, one
+/// point per value in sweep order; the runs themselves are drawn as dots.
+fn means_per_value(
+    rows: &[&AccuracyRow],
+    method: &str,
+    x: impl Fn(&AccuracyRow) -> f64,
+) -> Vec<(f64, f64)> {
+    let mut out: Vec<(f64, f64, f64, usize)> = Vec::new();
+    for r in rows
+        .iter()
+        .filter(|r| r.method == method && r.error.is_finite() && r.error > 0.0)
+    {
+        match out.last_mut() {
+            Some(last) if last.0 == r.h => {
+                last.1 += x(r);
+                last.2 += r.error;
+                last.3 += 1;
+            }
+            _ => out.push((r.h, x(r), r.error, 1)),
+        }
+    }
+    out.into_iter()
+        .map(|(_, x, e, n)| (x / n as f64, e / n as f64))
+        .collect()
+}
+
 /// Per case: error against wall time (Pareto front marked) and error
 /// against the swept variable with the fitted order in the legend.
 pub fn accuracy_charts(
@@ -161,8 +188,9 @@ pub fn accuracy_charts(
                         .filter(|r| r.method == *m && r.error.is_finite() && r.error > 0.0)
                         .map(|r| (r.wall_s, r.error))
                         .collect();
+                    let line = means_per_value(rows, m, |r| r.wall_s);
                     chart
-                        .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
+                        .draw_series(LineSeries::new(line, color.stroke_width(2)))
                         .map_err(|e| e.to_string())?
                         .label(m.to_string())
                         .legend(move |(x, y)| {
@@ -250,8 +278,9 @@ pub fn accuracy_charts(
                         .map(|r| (r.h, r.error))
                         .collect();
                     pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+                    let line = means_per_value(rows, m, |r| r.h);
                     chart
-                        .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
+                        .draw_series(LineSeries::new(line, color.stroke_width(2)))
                         .map_err(|e| e.to_string())?
                         .label(format!("{m} (order {order:.2})"))
                         .legend(move |(x, y)| {
