@@ -78,7 +78,14 @@ pub fn extrapolate<const D: usize>(
             *p = if sw > 0.0 { (sp / sw).max(0.0) } else { 0.0 };
             *rw = rho_of_p(*p);
         });
-    // Velocities, per axis.
+    no_slip_velocity(inp, vw);
+}
+
+/// Writes the no-slip velocity `vw` of the wall particles (fluid entries:
+/// their velocity). One sweep over the wall particles' neighbour lists per
+/// axis.
+pub fn no_slip_velocity<const D: usize>(inp: &WallInputs<D>, vw: &mut [Vec<f64>; D]) {
+    let point = |i: usize| -> [f64; D] { std::array::from_fn(|a| inp.pos[a][i]) };
     for (a, vwa) in vw.iter_mut().enumerate() {
         vwa.par_iter_mut().enumerate().for_each(|(i, v)| {
             if inp.kind[i] == 0 {

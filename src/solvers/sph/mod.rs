@@ -1,11 +1,12 @@
 //! Smoothed particle hydrodynamics (section 2.2.1 of the notes): `sph1d`
 //! (compressible gas, [`gas1d`]) and `sph2d`/`sph3d` (free-surface liquids,
-//! [`liquid`]: weakly compressible [`wcsph`]; `method.pressure = "dfsph"`
-//! is not implemented yet and is rejected by name).
+//! [`liquid`]: weakly compressible [`wcsph`], `method.pressure = "wcsph"`,
+//! or divergence-free [`dfsph`], `method.pressure = "dfsph"`).
 //!
 //! Shared mechanisms live in `core`: kernels in
 //! [`crate::core::sph_kernels`], cell lists in [`crate::core::neighbours`].
 pub mod adami2012_walls;
+pub mod dfsph;
 pub mod gas1d;
 pub mod liquid;
 pub mod presets;

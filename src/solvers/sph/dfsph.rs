@@ -1,0 +1,666 @@
+//! Divergence-free SPH (Bender & Koschier 2015, "Divergence-free smoothed
+//! particle hydrodynamics", SCA; 2017, "Divergence-free SPH for
+//! incompressible and viscous fluids", IEEE TVCG 23:1193): the pressure
+//! solves of `method.pressure = "dfsph"`.
+//!
+//! A step (the order of the 2017 paper, Algorithm 1):
+//!
+//! ```text
+//! v*   = v + dt a_np                       non-pressure forces (gravity, Morris, Monaghan AV)
+//! v*  -= dt sum_j m (k_i/rho_i + k_j/rho_j) grad W_ij   constant-density solve (k, Jacobi)
+//! x   += dt v*
+//! neighbours; rho_i = sum_j m W_ij; alpha_i            once per step
+//! v*  -= dt sum_j m (kv_i/rho_i + kv_j/rho_j) grad W_ij  divergence-free solve (kv, Jacobi)
+//! v    = v*; a_np for the next step
+//! ```
+//!
+//! with the stiffness factor (the inverse Jacobi diagonal)
+//! `alpha_i = 1 / (|sum_j m grad W_ij|^2 + sum_{j fluid} |m grad W_ij|^2)`
+//! and the updates
+//!
+//! ```text
+//! density:     dk_i  = rho_i alpha_i (rho*_i - rho0) / dt^2,  rho*_i = rho_i + dt Drho_i/Dt
+//! divergence:  dkv_i = rho_i alpha_i (Drho_i/Dt) / dt,        Drho_i/Dt = sum_j m (v*_i - v*_j) . grad W_ij
+//! ```
+//!
+//! `k_i = p_i / rho_i` is a pressure over density, independent of `dt`, so
+//! both solves warm-start from the previous step's `k` and `kv` unscaled,
+//! and the pressure field reported is `p = rho (k + kv)`. The iterations
+//! are Jacobi's relaxed by [`relaxation`] (0.5 in 2D, 0.3 in 3D). With a free surface they are
+//! projected: `k_i` and `kv_i` stay >= 0, so a particle without pressure
+//! may expand; the residual counts `rho*_i - rho0` where `k_i > 0` or
+//! `rho*_i > rho0`. The divergence solve skips particles with fewer than
+//! 60 % of a full support's neighbours (Bender & Koschier skip those below
+//! 20 in 3D).
+//!
+//! Stopping: the density solve when the mean residual over the fluid is
+//! below `density_tolerance * rho0` (at least two iterations), the
+//! divergence solve when the mean `|Drho/Dt| / rho0` over the fluid is
+//! below `divergence_tolerance`, a rate in 1/s (at least one iteration;
+//! the default 0.1/s is 0.1 % of density per step at dt = 0.01, the
+//! per-step tolerance of Bender & Koschier); both stop at their caps.
+//!
+//! Walls: the dummy particles of Adami et al. (2012) are static
+//! contributors. They add `m W_ib` to the density and `m grad W_ib . v_i`
+//! to its rate (`v_b = 0`), with the fluid's mass `m = rho0 V`: inside a
+//! filled lattice of dummy particles Akinci et al.'s (2012) boundary
+//! volume `1 / sum_b' W_bb'` is the lattice volume `V` (the formula itself
+//! would count the fluid half of the innermost layer's support as missing
+//! and double its volume). Their pressure is Adami's extrapolation from
+//! the fluid, in `k` units `k_b = sum_f (k_f + g . (x_b - x_f)) W_bf /
+//! sum_f W_bf` (without `g` in the divergence solve), recomputed at every
+//! iteration ([`wall_kappa`]), and enters the symmetric pressure force as
+//! `k_i / rho_i + k_b / rho0`. Mirroring the particle's own pressure onto
+//! the wall (`p_b = p_i`) was tried first: it gives a near-wall particle
+//! no pressure gradient along the wall, so the column slid down the side
+//! walls, and its local term let an odd-even pressure mode grow along
+//! them. The no-slip velocity of the viscous term is Adami's
+//! ([`super::adami2012_walls::no_slip_velocity`]).
+//!
+//! Cost per solver iteration: two sweeps over the fluid's neighbour pairs
+//! (the velocity update, about 15 flops per pair, and the density rate,
+//! about 10), one sweep over the walls' pairs (their pressure, about 8),
+//! and O(N) besides; per step, one more sweep for `rho` and `alpha` and one
+//! for the non-pressure forces, plus the neighbour search. Nothing is
+//! allocated: every buffer lives in [`Buffers`].
+use rayon::prelude::*;
+
+use crate::core::neighbours::{CellList, NeighbourList};
+use crate::core::sph_kernels::FixedKernel;
+
+/// Jacobi relaxation: `alpha_i` is the diagonal of the double-summation
+/// pressure operator, whose spectrum relative to it reaches 2 already for
+/// the `(-1/4, 0, 1/2, 0, -1/4)` stencil of the 1D analogue and exceeds it
+/// on particles: unrelaxed (the papers' 1) and at 0.8 the hydrostatic tank
+/// diverged once a solve ran past a few iterations; 0.5 converges. The 3D
+/// support holds more neighbours and a wider spectrum: the 3D dam break
+/// diverged at 0.5 and converges at 0.35 and 0.25; 0.3 is used.
+pub fn relaxation(dim: usize) -> f64 {
+    if dim <= 2 {
+        0.5
+    } else {
+        0.3
+    }
+}
+
+/// Settings of the two solves (`[method]` keys of `dfsph`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Settings {
+    /// Mean relative density error the density solve iterates down to.
+    pub density_tolerance: f64,
+    /// Mean relative density change rate (1/s) the divergence solve
+    /// iterates down to.
+    pub divergence_tolerance: f64,
+    /// Iteration cap of the density solve.
+    pub max_iterations: usize,
+    /// Iteration cap of the divergence solve.
+    pub max_divergence_iterations: usize,
+}
+
+/// Constants of the step.
+#[derive(Debug, Clone, Copy)]
+pub struct Physics<const D: usize> {
+    /// Particle mass (fluid and walls).
+    pub m: f64,
+    /// Rest density.
+    pub rho0: f64,
+    /// Kinematic viscosity (Morris).
+    pub nu: f64,
+    /// Monaghan artificial viscosity coefficient.
+    pub alpha: f64,
+    /// Signal speed of the artificial viscosity.
+    pub c_av: f64,
+    /// Body acceleration.
+    pub g: [f64; D],
+    /// Whether a free surface exists: pressures are clamped at 0.
+    pub free_surface: bool,
+    /// Fewest neighbours (self included) of a particle in the divergence
+    /// solve.
+    pub min_neighbours: usize,
+    /// Number of fluid particles (the means of the residuals).
+    pub n_fluid: usize,
+}
+
+/// The particles' geometry for one step.
+pub struct Geometry<'a, const D: usize> {
+    /// Positions.
+    pub pos: &'a [Vec<f64>; D],
+    /// 1 for walls.
+    pub kind: &'a [u32],
+    /// Neighbours.
+    pub nl: &'a NeighbourList,
+    /// Cells (minimum image).
+    pub cells: &'a CellList<D>,
+    /// Kernel.
+    pub kernel: FixedKernel,
+}
+
+impl<const D: usize> Geometry<'_, D> {
+    #[inline]
+    fn point(&self, i: usize) -> [f64; D] {
+        std::array::from_fn(|a| self.pos[a][i])
+    }
+
+    /// Calls `f(j, x_i - x_j, grad factor)` for the neighbours of `i`
+    /// inside the support (`grad W_ij = factor (x_i - x_j)`), with `W_ij`.
+    #[inline]
+    fn for_pairs(&self, i: usize, mut f: impl FnMut(usize, [f64; D], f64, f64)) {
+        let xi = self.point(i);
+        let r2max = self.kernel.radius() * self.kernel.radius();
+        for &j in self.nl.of(i) {
+            let j = j as usize;
+            if j == i {
+                continue;
+            }
+            let d = self.cells.delta(&xi, &self.point(j));
+            let r2: f64 = d.iter().map(|x| x * x).sum();
+            if r2 >= r2max {
+                continue;
+            }
+            let (w, g) = self.kernel.w_and_grad(r2.sqrt());
+            f(j, d, w, g);
+        }
+    }
+}
+
+/// Per-particle buffers of the method, sized once.
+#[derive(Debug, Default)]
+pub struct Buffers<const D: usize> {
+    /// `alpha_i` (0 for walls and isolated particles).
+    pub factor: Vec<f64>,
+    /// `k_i = p_i / rho_i` of the density solve (accumulated, warm start).
+    pub kappa: Vec<f64>,
+    /// `kv_i` of the divergence solve (accumulated, warm start).
+    pub kappa_v: Vec<f64>,
+    /// The increment of the current iteration.
+    pub dk: Vec<f64>,
+    /// `Drho_i/Dt` of the current velocities.
+    pub rate: Vec<f64>,
+    /// Velocity change of the current iteration.
+    pub dv: Vec<[f64; D]>,
+    /// Wall `k` applied so far in the current solve.
+    pub kw: Vec<f64>,
+    /// Its change in the current iteration.
+    pub dkw: Vec<f64>,
+    /// Whether the particle has enough neighbours for the divergence solve.
+    pub interior: Vec<bool>,
+}
+
+/// What the solves report.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SolveReport {
+    /// Iterations of the density solve.
+    pub iterations: usize,
+    /// Its final mean relative density error.
+    pub density_error: f64,
+    /// Iterations of the divergence solve.
+    pub divergence_iterations: usize,
+    /// Its final mean relative density change rate (1/s).
+    pub divergence_error: f64,
+}
+
+impl<const D: usize> Buffers<D> {
+    /// Buffers for `n` particles.
+    pub fn new(n: usize) -> Self {
+        Buffers {
+            factor: vec![0.0; n],
+            kappa: vec![0.0; n],
+            kappa_v: vec![0.0; n],
+            dk: vec![0.0; n],
+            rate: vec![0.0; n],
+            dv: vec![[0.0; D]; n],
+            kw: vec![0.0; n],
+            dkw: vec![0.0; n],
+            interior: vec![false; n],
+        }
+    }
+
+    /// Applies `perm` (a cell sort) to the fields that persist between
+    /// steps (the warm starts).
+    pub fn permute(&mut self, cells: &CellList<D>, scratch: &mut Vec<f64>) {
+        cells.permute(&mut self.kappa, scratch);
+        cells.permute(&mut self.kappa_v, scratch);
+    }
+}
+
+/// Densities `rho_i = sum_j m W_ij` (self, fluid and walls; walls: `rho0`),
+/// the factors `alpha_i` and the interior flags. One sweep over the pairs.
+pub fn densities_and_factors<const D: usize>(
+    g: &Geometry<D>,
+    ph: &Physics<D>,
+    rho: &mut [f64],
+    b: &mut Buffers<D>,
+) {
+    let w0 = g.kernel.w0();
+    rho.par_iter_mut()
+        .zip(b.factor.par_iter_mut())
+        .zip(b.interior.par_iter_mut())
+        .enumerate()
+        .for_each(|(i, ((r, fac), inside))| {
+            if g.kind[i] != 0 {
+                (*r, *fac, *inside) = (ph.rho0, 0.0, false);
+                return;
+            }
+            let mut sum_w = w0;
+            let mut grad = [0.0; D];
+            let mut sq = 0.0;
+            let mut count = 1;
+            g.for_pairs(i, |j, d, w, f| {
+                sum_w += w;
+                count += 1;
+                let mut g2 = 0.0;
+                for k in 0..D {
+                    let gk = ph.m * f * d[k];
+                    grad[k] += gk;
+                    g2 += gk * gk;
+                }
+                if g.kind[j] == 0 {
+                    sq += g2;
+                }
+            });
+            *r = ph.m * sum_w;
+            let den: f64 = grad.iter().map(|x| x * x).sum::<f64>() + sq;
+            *fac = if den > 1e-12 * ph.rho0 * ph.rho0 / (g.kernel.h() * g.kernel.h()) {
+                1.0 / den
+            } else {
+                0.0
+            };
+            *inside = count >= ph.min_neighbours;
+        });
+}
+
+/// `Drho_i/Dt = sum_j m (v_i - v_j) . grad W_ij` (walls at rest) into
+/// `rate`, zero for walls. One sweep over the pairs.
+pub fn density_rate<const D: usize>(
+    g: &Geometry<D>,
+    ph: &Physics<D>,
+    vel: &[Vec<f64>; D],
+    rate: &mut [f64],
+) {
+    rate.par_iter_mut().enumerate().for_each(|(i, out)| {
+        if g.kind[i] != 0 {
+            *out = 0.0;
+            return;
+        }
+        let vi: [f64; D] = std::array::from_fn(|a| vel[a][i]);
+        let mut s = 0.0;
+        g.for_pairs(i, |j, d, _, f| {
+            let wall = g.kind[j] != 0;
+            let mut dot = 0.0;
+            for k in 0..D {
+                let vj = if wall { 0.0 } else { vel[k][j] };
+                dot += (vi[k] - vj) * d[k];
+            }
+            s += dot * f;
+        });
+        *out = ph.m * s;
+    });
+}
+
+/// Adami's wall pressure in `k` units from the fluid's total `k`:
+/// `k_b = sum_f (k_f + g . (x_b - x_f)) W_bf / sum_f W_bf` (without the
+/// `g` term when `hydrostatic` is false; clamped at 0 with a free
+/// surface). Writes the change since the last call into `dkw` and keeps
+/// the value in `applied` (zero it at the start of a solve), so that the
+/// velocity updates stay exact increments. One sweep over the walls'
+/// neighbour lists.
+pub fn wall_kappa<const D: usize>(
+    g: &Geometry<D>,
+    ph: &Physics<D>,
+    k: &[f64],
+    hydrostatic: bool,
+    applied: &mut [f64],
+    dkw: &mut [f64],
+) {
+    applied
+        .par_iter_mut()
+        .zip(dkw.par_iter_mut())
+        .enumerate()
+        .for_each(|(i, (ap, d))| {
+            if g.kind[i] == 0 {
+                *d = 0.0;
+                return;
+            }
+            let xi = g.point(i);
+            let (mut sw, mut sk) = (0.0, 0.0);
+            for &j in g.nl.of(i) {
+                let j = j as usize;
+                if g.kind[j] != 0 {
+                    continue;
+                }
+                let dx = g.cells.delta(&xi, &g.point(j));
+                let w = g.kernel.w(dx.iter().map(|x| x * x).sum::<f64>().sqrt());
+                if w == 0.0 {
+                    continue;
+                }
+                let gd: f64 = if hydrostatic {
+                    (0..D).map(|a| ph.g[a] * dx[a]).sum()
+                } else {
+                    0.0
+                };
+                sw += w;
+                sk += w * (k[j] + gd);
+            }
+            let mut kb = if sw > 0.0 { sk / sw } else { 0.0 };
+            if ph.free_surface {
+                kb = kb.max(0.0);
+            }
+            *d = kb - *ap;
+            *ap = kb;
+        });
+}
+
+/// `v_i -= dt [sum_j m (k_i/rho_i + k_j/rho_j) grad W_ij + sum_b m (k_i/rho_i + kw_b/rho0) grad W_ib]`
+/// for the fluid, `k` for the fluid and `kw` for the walls (totals or
+/// increments). One sweep over the pairs, then one O(N) pass per axis.
+#[allow(clippy::too_many_arguments)]
+pub fn apply_pressure<const D: usize>(
+    g: &Geometry<D>,
+    ph: &Physics<D>,
+    rho: &[f64],
+    k: &[f64],
+    kw: &[f64],
+    dt: f64,
+    dv: &mut [[f64; D]],
+    vel: &mut [Vec<f64>; D],
+) {
+    dv.par_iter_mut().enumerate().for_each(|(i, out)| {
+        *out = [0.0; D];
+        if g.kind[i] != 0 {
+            return;
+        }
+        let ki = k[i] / rho[i];
+        let mut a = [0.0; D];
+        g.for_pairs(i, |j, d, _, f| {
+            let s = if g.kind[j] == 0 {
+                ki + k[j] / rho[j]
+            } else {
+                ki + kw[j] / ph.rho0
+            };
+            if s != 0.0 {
+                for x in 0..D {
+                    a[x] += s * f * d[x];
+                }
+            }
+        });
+        let c = -dt * ph.m;
+        *out = std::array::from_fn(|x| c * a[x]);
+    });
+    for (ax, v) in vel.iter_mut().enumerate() {
+        v.par_iter_mut()
+            .zip(dv.par_iter())
+            .for_each(|(v, d)| *v += d[ax]);
+    }
+}
+
+/// One projected Jacobi update of `kappa` from the per-particle target
+/// `err_i` (an increment `rho_i alpha_i err_i / scale`) into `dk`; returns
+/// the mean residual over the fluid (the error where a pressure acts or
+/// could act), relative to `rho0`.
+#[allow(clippy::too_many_arguments)]
+fn jacobi_update<const D: usize>(
+    kind: &[u32],
+    ph: &Physics<D>,
+    rho: &[f64],
+    factor: &[f64],
+    err: &[f64],
+    scale: f64,
+    kappa: &mut [f64],
+    dk: &mut [f64],
+) {
+    kappa
+        .par_iter_mut()
+        .zip(dk.par_iter_mut())
+        .enumerate()
+        .for_each(|(i, (k, d))| {
+            if kind[i] != 0 {
+                *d = 0.0;
+                return;
+            }
+            let mut next = *k + relaxation(D) * rho[i] * factor[i] * err[i] / scale;
+            if ph.free_surface {
+                next = next.max(0.0);
+            }
+            *d = next - *k;
+            *k = next;
+        });
+}
+
+/// Mean over the fluid of the residual `|e_i|` where `kappa_i > 0` or
+/// `e_i > 0` (free surface), `|e_i|` everywhere otherwise, over `norm`.
+fn mean_residual<const D: usize>(
+    kind: &[u32],
+    ph: &Physics<D>,
+    kappa: &[f64],
+    err: &[f64],
+    n_fluid: usize,
+    norm: f64,
+) -> f64 {
+    let s: f64 = (0..kind.len())
+        .into_par_iter()
+        .filter(|&i| kind[i] == 0)
+        .map(|i| {
+            let e = err[i];
+            if !ph.free_surface || kappa[i] > 0.0 || e > 0.0 {
+                e.abs()
+            } else {
+                0.0
+            }
+        })
+        .sum();
+    s / (n_fluid.max(1) as f64 * norm)
+}
+
+/// The constant-density solve on the predicted velocities `vel`: warm
+/// start from `b.kappa`, then Jacobi iterations until the mean density
+/// error is below the tolerance (at least two) or the cap. Returns
+/// (iterations, final mean relative error). Cost per iteration: two sweeps
+/// over the pairs.
+pub fn solve_density<const D: usize>(
+    g: &Geometry<D>,
+    ph: &Physics<D>,
+    set: &Settings,
+    rho: &[f64],
+    dt: f64,
+    b: &mut Buffers<D>,
+    vel: &mut [Vec<f64>; D],
+) -> (usize, f64) {
+    if ph.free_surface {
+        b.kappa.par_iter_mut().for_each(|k| *k = k.max(0.0));
+    }
+    b.kw.par_iter_mut().for_each(|k| *k = 0.0);
+    wall_kappa(g, ph, &b.kappa, true, &mut b.kw, &mut b.dkw);
+    apply_pressure(g, ph, rho, &b.kappa, &b.dkw, dt, &mut b.dv, vel);
+    let predicted = |b: &mut Buffers<D>| {
+        // rate <- rho*_i - rho0 = rho_i + dt Drho_i/Dt - rho0
+        b.rate
+            .par_iter_mut()
+            .zip(rho.par_iter())
+            .for_each(|(r, rh)| *r = rh + dt * *r - ph.rho0);
+    };
+    density_rate(g, ph, vel, &mut b.rate);
+    predicted(b);
+    let mut err = mean_residual(g.kind, ph, &b.kappa, &b.rate, ph.n_fluid, ph.rho0);
+    let mut it = 0;
+    while (err > set.density_tolerance || it < 2) && it < set.max_iterations {
+        jacobi_update(
+            g.kind,
+            ph,
+            rho,
+            &b.factor,
+            &b.rate,
+            dt * dt,
+            &mut b.kappa,
+            &mut b.dk,
+        );
+        wall_kappa(g, ph, &b.kappa, true, &mut b.kw, &mut b.dkw);
+        apply_pressure(g, ph, rho, &b.dk, &b.dkw, dt, &mut b.dv, vel);
+        density_rate(g, ph, vel, &mut b.rate);
+        predicted(b);
+        err = mean_residual(g.kind, ph, &b.kappa, &b.rate, ph.n_fluid, ph.rho0);
+        it += 1;
+    }
+    (it, err)
+}
+
+/// The divergence-free solve on `vel` (after the position update and the
+/// new densities and factors): warm start from `b.kappa_v`, then Jacobi
+/// iterations until the mean `Drho/Dt / rho0` is below the tolerance (at
+/// least one) or the cap. Particles short of neighbours take no part.
+/// Returns (iterations, final mean relative rate in 1/s). Cost per
+/// iteration: two sweeps over the pairs.
+pub fn solve_divergence<const D: usize>(
+    g: &Geometry<D>,
+    ph: &Physics<D>,
+    set: &Settings,
+    rho: &[f64],
+    dt: f64,
+    b: &mut Buffers<D>,
+    vel: &mut [Vec<f64>; D],
+) -> (usize, f64) {
+    let clamp = |b: &mut Buffers<D>| {
+        let inside = &b.interior;
+        b.rate
+            .par_iter_mut()
+            .zip(inside.par_iter())
+            .for_each(|(r, &ok)| {
+                if !ok {
+                    *r = 0.0;
+                }
+            });
+    };
+    {
+        let inside = &b.interior;
+        b.kappa_v
+            .par_iter_mut()
+            .zip(inside.par_iter())
+            .for_each(|(k, &ok)| {
+                if !ok {
+                    *k = 0.0;
+                } else if ph.free_surface {
+                    *k = k.max(0.0);
+                }
+            });
+    }
+    b.kw.par_iter_mut().for_each(|k| *k = 0.0);
+    wall_kappa(g, ph, &b.kappa_v, false, &mut b.kw, &mut b.dkw);
+    apply_pressure(g, ph, rho, &b.kappa_v, &b.dkw, dt, &mut b.dv, vel);
+    density_rate(g, ph, vel, &mut b.rate);
+    clamp(b);
+    let mut err = mean_residual(g.kind, ph, &b.kappa_v, &b.rate, ph.n_fluid, ph.rho0);
+    let mut it = 0;
+    while (err > set.divergence_tolerance || it < 1) && it < set.max_divergence_iterations {
+        jacobi_update(
+            g.kind,
+            ph,
+            rho,
+            &b.factor,
+            &b.rate,
+            dt,
+            &mut b.kappa_v,
+            &mut b.dk,
+        );
+        wall_kappa(g, ph, &b.kappa_v, false, &mut b.kw, &mut b.dkw);
+        apply_pressure(g, ph, rho, &b.dk, &b.dkw, dt, &mut b.dv, vel);
+        density_rate(g, ph, vel, &mut b.rate);
+        clamp(b);
+        err = mean_residual(g.kind, ph, &b.kappa_v, &b.rate, ph.n_fluid, ph.rho0);
+        it += 1;
+    }
+    (it, err)
+}
+
+/// Non-pressure accelerations of the fluid into `acc` (walls: 0): gravity,
+/// Morris laminar viscosity (walls through their no-slip velocity `vw`) and
+/// Monaghan's artificial viscosity with signal speed `c_av`, as in
+/// [`super::wcsph`]. Returns the largest |acceleration|. One sweep over the
+/// pairs.
+pub fn non_pressure<const D: usize>(
+    g: &Geometry<D>,
+    ph: &Physics<D>,
+    vel: &[Vec<f64>; D],
+    vw: &[Vec<f64>; D],
+    rho: &[f64],
+    acc: &mut [[f64; D]],
+) -> f64 {
+    let h = g.kernel.h();
+    let eps = 0.01 * h * h;
+    acc.par_iter_mut()
+        .enumerate()
+        .map(|(i, out)| {
+            if g.kind[i] != 0 {
+                *out = [0.0; D];
+                return 0.0;
+            }
+            let vi: [f64; D] = std::array::from_fn(|a| vel[a][i]);
+            let ri = rho[i];
+            let mut a = ph.g;
+            g.for_pairs(i, |j, d, _, f| {
+                let wall = g.kind[j] != 0;
+                let rj = rho[j];
+                let r2: f64 = d.iter().map(|x| x * x).sum();
+                let mut vdx = 0.0;
+                let mut vij = [0.0; D];
+                for k in 0..D {
+                    let vj = if wall { 0.0 } else { vel[k][j] };
+                    vdx += (vi[k] - vj) * d[k];
+                    vij[k] = vi[k] - if wall { vw[k][j] } else { vj };
+                }
+                let visc = ph.m * ph.nu * (ri + rj) / (ri * rj) * f * r2 / (r2 + eps);
+                let mut av = 0.0;
+                if ph.alpha > 0.0 && vdx < 0.0 {
+                    let mu = h * vdx / (r2 + eps);
+                    let pi_ij = -ph.alpha * ph.c_av * mu / (0.5 * (ri + rj));
+                    av = -ph.m * pi_ij * f;
+                }
+                for k in 0..D {
+                    a[k] += av * d[k] + visc * vij[k];
+                }
+            });
+            *out = a;
+            a.iter().map(|x| x * x).sum::<f64>()
+        })
+        .reduce(|| 0.0, f64::max)
+        .sqrt()
+}
+
+/// `W(0) + sum W(|x|)` over the lattice nodes of spacing `dx` around the
+/// origin: the summation density of a full lattice, over `m`.
+pub fn lattice_kernel_sum<const D: usize>(kernel: &FixedKernel, dx: f64) -> f64 {
+    let n = (kernel.radius() / dx).ceil() as i64;
+    let span = 2 * n + 1;
+    let total = span.pow(D as u32);
+    let mut s = 0.0;
+    for m in 0..total {
+        let mut mm = m;
+        let mut r2 = 0.0;
+        for _ in 0..D {
+            let k = mm % span - n;
+            mm /= span;
+            r2 += (k as f64 * dx).powi(2);
+        }
+        s += kernel.w(r2.sqrt());
+    }
+    s
+}
+
+/// Number of lattice nodes (the centre included) strictly inside the
+/// kernel support.
+pub fn lattice_neighbours<const D: usize>(kernel: &FixedKernel, dx: f64) -> usize {
+    let n = (kernel.radius() / dx).ceil() as i64;
+    let span = 2 * n + 1;
+    let total = span.pow(D as u32);
+    let r2max = kernel.radius() * kernel.radius();
+    (0..total)
+        .filter(|&m| {
+            let mut mm = m;
+            let mut r2 = 0.0;
+            for _ in 0..D {
+                let k = mm % span - n;
+                mm /= span;
+                r2 += (k as f64 * dx).powi(2);
+            }
+            r2 < r2max
+        })
+        .count()
+}
