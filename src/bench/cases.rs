@@ -237,26 +237,28 @@ pub fn accuracy(quick: bool) -> Vec<Sweep> {
     } else {
         &[0.125, 0.0625, 0.03125]
     };
-    out.push(Sweep {
-        case: "dam_break_front",
-        solver: "sph2d",
-        method: "wcsph".to_string(),
-        error_key: "front_deviation",
-        measure: Some(front_deviation),
-        variable: "h",
-        expected_order: None,
-        runs: dh
-            .iter()
-            .map(|&h| {
-                let scene = format!(
-                    "name = \"bench dam break\"\nsolver = \"sph2d\"\npreset = \"dam_break\"\n\
-                     [params]\na = 1.0\n[resolution]\nh = {h}\n[method]\npressure = \"wcsph\"\n\
-                     [time]\nend = 0.8\n[output]\nevery = 0.02\n"
-                );
-                (h, "a=1".to_string(), scene)
-            })
-            .collect(),
-    });
+    for pressure in ["wcsph", "dfsph"] {
+        out.push(Sweep {
+            case: "dam_break_front",
+            solver: "sph2d",
+            method: pressure.to_string(),
+            error_key: "front_deviation",
+            measure: Some(front_deviation),
+            variable: "h",
+            expected_order: None,
+            runs: dh
+                .iter()
+                .map(|&h| {
+                    let scene = format!(
+                        "name = \"bench dam break\"\nsolver = \"sph2d\"\npreset = \"dam_break\"\n\
+                         [params]\na = 1.0\n[resolution]\nh = {h}\n[method]\npressure = \"{pressure}\"\n\
+                         [time]\nend = 0.8\n[output]\nevery = 0.02\n"
+                    );
+                    (h, "a=1".to_string(), scene)
+                })
+                .collect(),
+        });
+    }
     out
 }
 
