@@ -11,11 +11,24 @@ use partiflow::core::rng::SplitMix64;
 use partiflow::solvers::vortex::vic::{VortexConfig, VortexSolver2};
 use std::time::Instant;
 
-/// Process CPU time (user + system, all threads) from /proc/self/stat, in
-/// seconds (clock ticks of 1/100 s). On a shared machine the wall-clock time
-/// of a 2-thread run is inflated by other processes; CPU time / threads is
-/// what the run would take on 2 idle cores.
+/// Process CPU time (all threads), in seconds: the sum of the threads'
+/// scheduler run times (nanoseconds, /proc/self/task/*/schedstat), or where
+/// those are missing user + system time from /proc/self/stat (clock ticks
+/// of 1/100 s, too coarse for single calls of a few ms). On a shared
+/// machine the wall-clock time of a 2-thread run is inflated by other
+/// processes; CPU time / threads is what the run would take on 2 idle cores.
 fn cpu_time() -> f64 {
+    let run_ns = std::fs::read_dir("/proc/self/task").ok().and_then(|tasks| {
+        let mut sum = 0u64;
+        for t in tasks.flatten() {
+            let s = std::fs::read_to_string(t.path().join("schedstat")).ok()?;
+            sum += s.split_whitespace().next()?.parse::<u64>().ok()?;
+        }
+        Some(sum)
+    });
+    if let Some(ns) = run_ns {
+        return ns as f64 * 1e-9;
+    }
     let s = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
     let after = s.rsplit(')').next().unwrap_or("");
     let f: Vec<&str> = after.split_whitespace().collect();

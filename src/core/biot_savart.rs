@@ -71,7 +71,7 @@ pub fn exp_neg(x: f64) -> f64 {
 /// `a * b + c`, fused into one rounding when `FUSED` (only used where the
 /// CPU has FMA instructions: elsewhere `mul_add` is a slow library call).
 #[inline(always)]
-fn madd<const FUSED: bool>(a: f64, b: f64, c: f64) -> f64 {
+pub(crate) fn madd<const FUSED: bool>(a: f64, b: f64, c: f64) -> f64 {
     if FUSED {
         a.mul_add(b, c)
     } else {

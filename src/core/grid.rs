@@ -145,7 +145,22 @@ impl GridSpec2 {
     ) -> Option<Self> {
         let (xmin, xmax) = min_max(x)?;
         let (ymin, ymax) = min_max(y)?;
+        Self::covering_sticky_box([xmin, xmax, ymin, ymax], h, margin, previous)
+    }
+
+    /// [`GridSpec2::covering_sticky`] of the bounding box
+    /// `[xmin, xmax, ymin, ymax]` (for callers that found it while writing
+    /// the positions); `None` if it is empty or not finite.
+    pub fn covering_sticky_box(
+        [xmin, xmax, ymin, ymax]: [f64; 4],
+        h: f64,
+        margin: usize,
+        previous: Option<(usize, usize)>,
+    ) -> Option<Self> {
         if !(xmin.is_finite() && xmax.is_finite() && ymin.is_finite() && ymax.is_finite()) {
+            return None;
+        }
+        if xmax < xmin || ymax < ymin {
             return None;
         }
         let m = margin as f64;

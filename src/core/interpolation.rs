@@ -24,6 +24,20 @@
 //! Tiles, keys and permutation live in [`P2m`] and are reused between calls,
 //! so the hot loops allocate nothing once buffers have grown.
 //!
+//! # 2D kernels
+//!
+//! The 2D P2M (banded path, see [`P2m`]) and M2P work on blocks of 64
+//! particles: grid coordinates and M4' weights are first computed across
+//! the block's particles (a loop that vectorises), then each particle
+//! updates or reads its 4 rows of 4 contiguous nodes as 4-wide vectors,
+//! without bounds checks in the interior. The scatter visits a block's
+//! particles 4 apart (`0, 4, 8, .., 1, 5, ..`): particles in lattice order
+//! hit overlapping nodes, and updating neighbours back to back would chain
+//! every load-add-store through store forwarding. Both are compiled for
+//! AVX2 and AVX-512 (fused multiply-adds) and chosen at run time
+//! ([`crate::core::biot_savart::detected_isa`]). Particles known to sit on
+//! lattice nodes are gathered by [`m2p_2d_at_nodes`] (one read per field).
+//!
 //! # Boundaries
 //!
 //! * [`Boundary::Periodic`]: positions are wrapped into the box
@@ -34,6 +48,7 @@
 //!   [`crate::core::grid::GridSpec2::covering`]) so nothing is dropped; P2M
 //!   reports how many particles were not deposited entirely.
 
+use crate::core::biot_savart::{detected_isa, madd, Isa};
 use crate::core::grid::{min_max_finite, GridSpec1, GridSpec2, GridSpec3};
 use crate::core::m4;
 use crate::core::parallel::for_each_block;
@@ -300,12 +315,20 @@ pub struct P2m {
     bands: Vec<Band>,
     /// Always use the sorted path (tests).
     sorted_only: bool,
+    /// `max |out|` of the last call (taken in the reduction, for free).
+    max_abs: f64,
 }
 
 impl P2m {
     /// Empty scratch; buffers grow on first use and are reused.
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// Largest `|value|` of the last output (NaN values ignored), found
+    /// while reducing the tiles, so it costs no pass over the grid.
+    pub fn max_abs(&self) -> f64 {
+        self.max_abs
     }
 
     /// P2M driver: tries the sort-free *banded* scatter and falls back to
@@ -320,8 +343,12 @@ impl P2m {
     /// free grid, or scrambled particle orders (tiles much larger than the
     /// grid), use the sorted path. `geom` lists `(positions, axis)` per
     /// dimension, slowest axis last.
+    ///
+    /// `deposit_run(tile, first, range)` deposits the particles `range` of
+    /// one chunk on the banded path (all of them finite and, on free grids,
+    /// entirely inside), `deposit` one particle on the sorted path.
     #[allow(clippy::too_many_arguments)]
-    fn scatter<C, D, Fo>(
+    fn scatter<C, D, R, Fo>(
         &mut self,
         n_particles: usize,
         geom: &[(&[f64], Axis)],
@@ -330,11 +357,13 @@ impl P2m {
         out: &mut [f64],
         cell: C,
         deposit: D,
+        deposit_run: R,
         fold: Fo,
     ) -> usize
     where
         C: Fn(usize) -> Option<(usize, bool)> + Sync,
         D: Fn(&mut [f64], usize, usize) + Sync,
+        R: Fn(&mut [f64], usize, std::ops::Range<usize>) + Sync,
         Fo: Fn(&[f64], &mut [f64]) + Sync,
     {
         let slow = geom[geom.len() - 1].1;
@@ -371,15 +400,14 @@ impl P2m {
             tile.fill(0.0);
             let first = bands[c].first;
             let end = ((c + 1) * BAND_CHUNK).min(n_particles);
-            for p in c * BAND_CHUNK..end {
-                deposit(tile, first, p);
-            }
+            deposit_run(tile, first, c * BAND_CHUNK..end);
         });
         let tiles = &self.tiles;
         let n_slow = slow.n as i64;
-        out.par_chunks_mut(out_plane)
+        self.max_abs = out
+            .par_chunks_mut(out_plane)
             .enumerate()
-            .for_each(|(r, out_row)| {
+            .map(|(r, out_row)| {
                 out_row.fill(0.0);
                 let r = r as i64;
                 let candidates: [i64; 3] = [r, r - n_slow, r + n_slow];
@@ -395,7 +423,9 @@ impl P2m {
                         }
                     }
                 }
-            });
+                max_abs_of(out_row)
+            })
+            .reduce(|| 0.0, f64::max);
         0
     }
 
@@ -499,9 +529,10 @@ impl P2m {
         // 4. Reduce: every output row gathers the tile rows that map onto it.
         let tiles = &self.tiles;
         let n_slow = slow.n as i64;
-        out.par_chunks_mut(out_plane)
+        self.max_abs = out
+            .par_chunks_mut(out_plane)
             .enumerate()
-            .for_each(|(r, out_row)| {
+            .map(|(r, out_row)| {
                 out_row.fill(0.0);
                 let r = r as i64;
                 let candidates: [i64; 3] = [r, r - n_slow, r + n_slow];
@@ -526,7 +557,9 @@ impl P2m {
                         fold(&tiles[off..off + plane], out_row);
                     }
                 }
-            });
+                max_abs_of(out_row)
+            })
+            .reduce(|| 0.0, f64::max);
         incomplete
     }
 
@@ -545,6 +578,14 @@ impl P2m {
     ) -> usize {
         assert_eq!(x.len(), q.len());
         let ax = Axis::new(grid.x0, grid.h, grid.n, bc);
+        let deposit = |tile: &mut [f64], first: usize, p: usize| {
+            let (i0, w) = m4::stencil(ax.coord(x[p]));
+            let local = (i0 + 1) as usize - first;
+            let t = &mut tile[local..local + 4];
+            for a in 0..4 {
+                t[a] += q[p] * w[a];
+            }
+        };
         self.scatter(
             x.len(),
             &[(x, ax)],
@@ -552,14 +593,8 @@ impl P2m {
             1,
             out,
             |p| ax.cell(ax.coord(x[p])),
-            |tile, first, p| {
-                let (i0, w) = m4::stencil(ax.coord(x[p]));
-                let local = (i0 + 1) as usize - first;
-                let t = &mut tile[local..local + 4];
-                for a in 0..4 {
-                    t[a] += q[p] * w[a];
-                }
-            },
+            deposit,
+            |tile, first, r| r.for_each(|p| deposit(tile, first, p)),
             |t, o| o[0] += t[0],
         )
     }
@@ -596,6 +631,24 @@ impl P2m {
         let ax = Axis::new(grid.x0, grid.h, grid.nx, bc);
         let ay = Axis::new(grid.y0, grid.h, grid.ny, bc);
         let pw = grid.nx + 3; // padded row: unwrapped columns -1 ..= nx + 1
+        let isa = detected_isa();
+        // The blocked kernel converts coordinates to i32.
+        let small = grid.nx.max(grid.ny) < (i32::MAX as usize) / 2;
+        let deposit = |tile: &mut [f64], first: usize, p: usize| {
+            let (i0, wx) = m4::stencil(ax.coord(x[p]));
+            let (j0, wy) = m4::stencil(ay.coord(y[p]));
+            let col = (i0 + 1) as usize;
+            let row = (j0 + 1) as usize - first;
+            let qp = q[p];
+            for (b, wyb) in wy.iter().enumerate() {
+                let base = (row + b) * pw + col;
+                let t = &mut tile[base..base + 4];
+                let qb = qp * wyb;
+                for a in 0..4 {
+                    t[a] += qb * wx[a];
+                }
+            }
+        };
         self.scatter(
             x.len(),
             &[(x, ax), (y, ay)],
@@ -607,20 +660,21 @@ impl P2m {
                 let (j, in_y) = ay.cell(ay.coord(y[p]))?;
                 Some((j, in_x && in_y))
             },
-            |tile, first, p| {
-                let (i0, wx) = m4::stencil(ax.coord(x[p]));
-                let (j0, wy) = m4::stencil(ay.coord(y[p]));
-                let col = (i0 + 1) as usize;
-                let row = (j0 + 1) as usize - first;
-                let qp = q[p];
-                for (b, wyb) in wy.iter().enumerate() {
-                    let base = (row + b) * pw + col;
-                    let t = &mut tile[base..base + 4];
-                    let qb = qp * wyb;
-                    for a in 0..4 {
-                        t[a] += qb * wx[a];
-                    }
+            deposit,
+            |tile, first, r| {
+                if !small {
+                    return r.for_each(|p| deposit(tile, first, p));
                 }
+                let run = Run2 {
+                    ax,
+                    ay,
+                    x: &x[r.clone()],
+                    y: &y[r.clone()],
+                    q: &q[r],
+                    pw,
+                    first,
+                };
+                deposit_run_2d_with(isa, &run, tile);
             },
             |t, o| fold_row(ax, t, o, scale),
         )
@@ -646,6 +700,25 @@ impl P2m {
         let pw = grid.nx + 3;
         let ph = grid.ny + 3;
         let nx = grid.nx;
+        let deposit = |tile: &mut [f64], first: usize, p: usize| {
+            let (i0, wx) = m4::stencil(ax.coord(x[p]));
+            let (j0, wy) = m4::stencil(ay.coord(y[p]));
+            let (k0, wz) = m4::stencil(az.coord(z[p]));
+            let col = (i0 + 1) as usize;
+            let row = (j0 + 1) as usize;
+            let lay = (k0 + 1) as usize - first;
+            let qp = q[p];
+            for (c, wzc) in wz.iter().enumerate() {
+                for (b, wyb) in wy.iter().enumerate() {
+                    let base = ((lay + c) * ph + row + b) * pw + col;
+                    let t = &mut tile[base..base + 4];
+                    let qb = qp * wzc * wyb;
+                    for a in 0..4 {
+                        t[a] += qb * wx[a];
+                    }
+                }
+            }
+        };
         self.scatter(
             x.len(),
             &[(x, ax), (y, ay), (z, az)],
@@ -658,25 +731,8 @@ impl P2m {
                 let (k, in_z) = az.cell(az.coord(z[p]))?;
                 Some((k, in_x && in_y && in_z))
             },
-            |tile, first, p| {
-                let (i0, wx) = m4::stencil(ax.coord(x[p]));
-                let (j0, wy) = m4::stencil(ay.coord(y[p]));
-                let (k0, wz) = m4::stencil(az.coord(z[p]));
-                let col = (i0 + 1) as usize;
-                let row = (j0 + 1) as usize;
-                let lay = (k0 + 1) as usize - first;
-                let qp = q[p];
-                for (c, wzc) in wz.iter().enumerate() {
-                    for (b, wyb) in wy.iter().enumerate() {
-                        let base = ((lay + c) * ph + row + b) * pw + col;
-                        let t = &mut tile[base..base + 4];
-                        let qb = qp * wzc * wyb;
-                        for a in 0..4 {
-                            t[a] += qb * wx[a];
-                        }
-                    }
-                }
-            },
+            deposit,
+            |tile, first, r| r.for_each(|p| deposit(tile, first, p)),
             |t, o| {
                 for pj in 0..ph {
                     if let Some(j) = ay.fold(pj as i64 - 1) {
@@ -693,6 +749,22 @@ impl P2m {
     }
 }
 
+/// `max |v|` of a slice (NaN ignored); 4 lanes so that it vectorises.
+#[inline]
+fn max_abs_of(v: &[f64]) -> f64 {
+    let mut m = [0.0f64; 4];
+    let mut it = v.chunks_exact(4);
+    for c in &mut it {
+        for a in 0..4 {
+            m[a] = m[a].max(c[a].abs());
+        }
+    }
+    for &x in it.remainder() {
+        m[0] = m[0].max(x.abs());
+    }
+    m[0].max(m[1]).max(m[2].max(m[3]))
+}
+
 /// Adds a padded tile row (unwrapped columns `-1 ..= n + 1`) into an output
 /// row of `n` nodes, wrapping or dropping the halo.
 #[inline]
@@ -706,6 +778,345 @@ fn fold_row(ax: Axis, t: &[f64], o: &mut [f64], scale: f64) {
         o[0] += scale * t[n + 1];
         o[1] += scale * t[n + 2];
     }
+}
+
+/// Particles whose M4' stencils the 2D kernels compute together, in a loop
+/// across particles that vectorises, before scattering or gathering with
+/// them (64: a block's stencils take 4.6 KB, in L1).
+const STENCIL_BLOCK: usize = 64;
+
+/// M4' stencils of up to [`STENCIL_BLOCK`] particles along one axis,
+/// weights stored by node (`w[a][k]`) so that computing them vectorises.
+struct BlockStencils {
+    /// `floor(s)`: the stencil is `floor(s) - 1 ..= floor(s) + 2`.
+    cell: [i32; STENCIL_BLOCK],
+    /// Weight of node `a` of particle `k`.
+    w: [[f64; STENCIL_BLOCK]; 4],
+}
+
+impl BlockStencils {
+    fn new() -> Self {
+        Self {
+            cell: [0; STENCIL_BLOCK],
+            w: [[0.0; STENCIL_BLOCK]; 4],
+        }
+    }
+
+    /// Stencils of the grid coordinates `s` (at most [`STENCIL_BLOCK`]).
+    ///
+    /// # Safety
+    /// Every `s` must be in `[0, i32::MAX)` (NaN excluded): truncation is
+    /// then `floor` and the conversion is exact.
+    #[inline(always)]
+    unsafe fn compute(&mut self, s: &[f64]) {
+        let n = s.len().min(STENCIL_BLOCK);
+        for (k, &sk) in s[..n].iter().enumerate() {
+            // SAFETY: 0 <= s < i32::MAX by the caller's contract.
+            let f: i32 = unsafe { sk.to_int_unchecked() };
+            self.cell[k] = f;
+            let [w0, w1, w2, w3] = m4::weights(sk - f as f64);
+            self.w[0][k] = w0;
+            self.w[1][k] = w1;
+            self.w[2][k] = w2;
+            self.w[3][k] = w3;
+        }
+    }
+
+    /// The 4 weights of particle `k`.
+    #[inline(always)]
+    fn weights(&self, k: usize) -> [f64; 4] {
+        [self.w[0][k], self.w[1][k], self.w[2][k], self.w[3][k]]
+    }
+}
+
+/// Grid coordinates of a block of positions along `ax` into `s`
+/// (the affine map on free axes, vectorised; wrapped on periodic ones).
+#[inline(always)]
+fn block_coords(ax: Axis, pos: &[f64], s: &mut [f64; STENCIL_BLOCK]) {
+    let n = pos.len().min(STENCIL_BLOCK);
+    if ax.periodic {
+        for k in 0..n {
+            s[k] = ax.coord(pos[k]);
+        }
+    } else {
+        for k in 0..n {
+            s[k] = (pos[k] - ax.x0) * ax.inv_h;
+        }
+    }
+}
+
+/// One chunk of the banded 2D P2M: particles whose stencils lie entirely
+/// inside the padded tile (rows `first - 1 ..`, `pw` columns).
+struct Run2<'a> {
+    ax: Axis,
+    ay: Axis,
+    x: &'a [f64],
+    y: &'a [f64],
+    q: &'a [f64],
+    pw: usize,
+    first: usize,
+}
+
+/// Banded 2D P2M of one chunk. Per block of [`STENCIL_BLOCK`] particles the
+/// stencils are computed first (vectorised across particles); the scatter
+/// then visits the block's particles in the order `0, 4, 8, .., 1, 5, ..`:
+/// particles come in lattice order, so neighbours in the array hit
+/// overlapping nodes, and updating them back to back chains every
+/// load-add-store through store forwarding (which also fails for the
+/// partially overlapping 4-wide row updates). Four apart, consecutive
+/// updates touch disjoint nodes and run in parallel. Cost: 4 rows x (one
+/// 4-wide load, multiply-add, store) per particle.
+#[inline(always)]
+fn deposit_run_2d<const FUSED: bool>(run: &Run2, tile: &mut [f64]) {
+    let Run2 {
+        ax,
+        ay,
+        x,
+        y,
+        q,
+        pw,
+        first,
+    } = *run;
+    let mut sx = [0.0; STENCIL_BLOCK];
+    let mut sy = [0.0; STENCIL_BLOCK];
+    let mut stx = BlockStencils::new();
+    let mut sty = BlockStencils::new();
+    // Every stencil's 4 rows lie in the tile: checked once per particle
+    // (`base <= limit`) before the unchecked row updates.
+    let limit = tile
+        .len()
+        .checked_sub(3 * pw + 4)
+        .expect("P2M tile shorter than one stencil");
+    let ptr = tile.as_mut_ptr();
+    for start in (0..x.len()).step_by(STENCIL_BLOCK) {
+        let end = (start + STENCIL_BLOCK).min(x.len());
+        let n = end - start;
+        block_coords(ax, &x[start..end], &mut sx);
+        block_coords(ay, &y[start..end], &mut sy);
+        // SAFETY: the banded path only runs on chunks whose particles are
+        // finite and (free grids) have their whole stencil inside the grid,
+        // so `s >= 1`; periodic coordinates are wrapped into `[0, n)`; grid
+        // sizes are checked to be below `i32::MAX` by the caller.
+        unsafe {
+            stx.compute(&sx[..n]);
+            sty.compute(&sy[..n]);
+        }
+        for r in 0..4 {
+            let mut k = r;
+            while k < n {
+                let col = stx.cell[k] as usize;
+                let row = (sty.cell[k] as usize).wrapping_sub(first);
+                let base = row.wrapping_mul(pw).wrapping_add(col);
+                assert!(base <= limit, "banded P2M stencil outside its tile");
+                let qp = q[start + k];
+                let (wx, wy) = (stx.weights(k), sty.weights(k));
+                for (b, wyb) in wy.iter().enumerate() {
+                    let qb = qp * wyb;
+                    // SAFETY: base + b pw + 3 < limit + 3 pw + 4 = tile.len().
+                    unsafe {
+                        let t = ptr.add(base + b * pw);
+                        for (a, &wxa) in wx.iter().enumerate() {
+                            *t.add(a) = madd::<FUSED>(qb, wxa, *t.add(a));
+                        }
+                    }
+                }
+                k += 4;
+            }
+        }
+    }
+}
+
+/// [`deposit_run_2d`] compiled for AVX2 (no fused multiply-adds).
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn deposit_run_2d_avx2(run: &Run2, tile: &mut [f64]) {
+    deposit_run_2d::<false>(run, tile)
+}
+
+/// [`deposit_run_2d`] compiled for AVX-512 with fused multiply-adds.
+///
+/// # Safety
+/// The CPU must support AVX-512F and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn deposit_run_2d_avx512(run: &Run2, tile: &mut [f64]) {
+    deposit_run_2d::<true>(run, tile)
+}
+
+/// [`deposit_run_2d`] with the instruction set `isa` (from [`detected_isa`]).
+#[inline]
+fn deposit_run_2d_with(isa: Isa, run: &Run2, tile: &mut [f64]) {
+    match isa {
+        // SAFETY: `isa` was detected at run time.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { deposit_run_2d_avx512(run, tile) },
+        // SAFETY: as above.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { deposit_run_2d_avx2(run, tile) },
+        _ => deposit_run_2d::<false>(run, tile),
+    }
+}
+
+/// M2P of one particle at grid coordinates `(sx, sy)` with the general
+/// stencil (wrapped on periodic, clipped on free grids); NaN for
+/// non-finite, 0 far outside a free grid.
+#[inline(always)]
+fn gather_one_2d<const F: usize>(
+    ax: Axis,
+    ay: Axis,
+    fields: &[&[f64]; F],
+    sx: f64,
+    sy: f64,
+) -> [f64; F] {
+    let (nx, ny) = (ax.n, ay.n);
+    if !(sx.is_finite() && sy.is_finite()) {
+        return [f64::NAN; F];
+    }
+    if !(within(sx) && within(sy)) {
+        // Far outside a free grid: the field is zero there.
+        return [0.0; F];
+    }
+    let (i0, wx) = m4::stencil(sx);
+    let (j0, wy) = m4::stencil(sy);
+    let mut acc = [0.0f64; F];
+    if i0 >= 0 && j0 >= 0 && i0 + 3 < nx as i64 && j0 + 3 < ny as i64 {
+        // Interior: 4 contiguous rows of 4 nodes.
+        let base = i0 as usize + nx * j0 as usize;
+        for (f, fld) in fields.iter().enumerate() {
+            let mut a = 0.0;
+            for (b, wyb) in wy.iter().enumerate() {
+                let r = &fld[base + b * nx..base + b * nx + 4];
+                a += wyb * (wx[0] * r[0] + wx[1] * r[1] + wx[2] * r[2] + wx[3] * r[3]);
+            }
+            acc[f] = a;
+        }
+    } else {
+        // Wrapped (periodic) or clipped (free) stencil.
+        let (ix, wx) = ax.gather_stencil(sx);
+        let (iy, wy) = ay.gather_stencil(sy);
+        for b in 0..4 {
+            let row = iy[b] * nx;
+            for (f, fld) in fields.iter().enumerate() {
+                let v = wx[0] * fld[row + ix[0]]
+                    + wx[1] * fld[row + ix[1]]
+                    + wx[2] * fld[row + ix[2]]
+                    + wx[3] * fld[row + ix[3]];
+                acc[f] += wy[b] * v;
+            }
+        }
+    }
+    acc
+}
+
+/// 2D M2P of the particles `x`, `y` into `outs` (one block). Per block of
+/// [`STENCIL_BLOCK`] particles: coordinates, an all-interior test and the
+/// stencils are computed across particles (vectorised); an interior block
+/// then gathers each field as 4 rows of 4 contiguous nodes without bounds
+/// checks (`v = sum_b wy_b row_b`, 4-wide, then `sum_a wx_a v_a`); a block
+/// with a particle near the edge, outside or non-finite takes
+/// [`gather_one_2d`] per particle. Cost per particle and field: 16 loads
+/// and multiply-adds (4 with 4-wide vectors).
+#[inline(always)]
+fn gather_block_2d<const F: usize, const FUSED: bool>(
+    ax: Axis,
+    ay: Axis,
+    fields: &[&[f64]; F],
+    x: &[f64],
+    y: &[f64],
+    o: &mut [&mut [f64]; F],
+) {
+    let nx = ax.n;
+    // Interior: floor(s) - 1 >= 0 and floor(s) + 2 < n, i.e. 1 <= s < n - 2.
+    let (hx, hy) = (ax.n as f64 - 2.0, ay.n as f64 - 2.0);
+    let small = ax.n.max(ay.n) < (i32::MAX as usize) / 2;
+    let mut sx = [0.0; STENCIL_BLOCK];
+    let mut sy = [0.0; STENCIL_BLOCK];
+    let mut stx = BlockStencils::new();
+    let mut sty = BlockStencils::new();
+    for start in (0..x.len()).step_by(STENCIL_BLOCK) {
+        let end = (start + STENCIL_BLOCK).min(x.len());
+        let n = end - start;
+        block_coords(ax, &x[start..end], &mut sx);
+        block_coords(ay, &y[start..end], &mut sy);
+        let mut inside = small;
+        for k in 0..n {
+            // Non-short-circuit so that the test vectorises; NaN fails it.
+            inside &= (sx[k] >= 1.0) & (sx[k] < hx) & (sy[k] >= 1.0) & (sy[k] < hy);
+        }
+        if !inside {
+            for k in 0..n {
+                let acc = gather_one_2d(ax, ay, fields, sx[k], sy[k]);
+                for f in 0..F {
+                    o[f][start + k] = acc[f];
+                }
+            }
+            continue;
+        }
+        // SAFETY: 1 <= s < n - 2 < i32::MAX for every particle of the block.
+        unsafe {
+            stx.compute(&sx[..n]);
+            sty.compute(&sy[..n]);
+        }
+        for k in 0..n {
+            let (wx, wy) = (stx.weights(k), sty.weights(k));
+            let base = (stx.cell[k] - 1) as usize + nx * (sty.cell[k] - 1) as usize;
+            for f in 0..F {
+                let fld = fields[f];
+                let mut v = [0.0f64; 4];
+                for (b, wyb) in wy.iter().enumerate() {
+                    // SAFETY: the block is interior: base + b nx + 3 <=
+                    // (nx - 1) + nx (ny - 1) < fld.len() (checked by the
+                    // caller to be nx ny).
+                    let r = unsafe { fld.get_unchecked(base + b * nx..base + b * nx + 4) };
+                    for a in 0..4 {
+                        v[a] = madd::<FUSED>(*wyb, r[a], v[a]);
+                    }
+                }
+                o[f][start + k] = madd::<FUSED>(
+                    v[0],
+                    wx[0],
+                    madd::<FUSED>(v[1], wx[1], madd::<FUSED>(v[2], wx[2], v[3] * wx[3])),
+                );
+            }
+        }
+    }
+}
+
+/// [`gather_block_2d`] compiled for AVX2 (no fused multiply-adds).
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn gather_block_2d_avx2<const F: usize>(
+    ax: Axis,
+    ay: Axis,
+    fields: &[&[f64]; F],
+    x: &[f64],
+    y: &[f64],
+    o: &mut [&mut [f64]; F],
+) {
+    gather_block_2d::<F, false>(ax, ay, fields, x, y, o)
+}
+
+/// [`gather_block_2d`] compiled for AVX-512 with fused multiply-adds.
+///
+/// # Safety
+/// The CPU must support AVX-512F and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn gather_block_2d_avx512<const F: usize>(
+    ax: Axis,
+    ay: Axis,
+    fields: &[&[f64]; F],
+    x: &[f64],
+    y: &[f64],
+    o: &mut [&mut [f64]; F],
+) {
+    gather_block_2d::<F, true>(ax, ay, fields, x, y, o)
 }
 
 /// 1D M2P: `out[p] = sum_i field[i] M4'((x_i - x_p)/h)`; nodes outside a free
@@ -751,57 +1162,74 @@ pub fn m2p_2d<const F: usize>(
     }
     let ax = Axis::new(grid.x0, grid.h, grid.nx, bc);
     let ay = Axis::new(grid.y0, grid.h, grid.ny, bc);
-    let (nx, ny) = (grid.nx, grid.ny);
+    let isa = detected_isa();
     for_each_block(outs, M2P_BLOCK, &|start, mut o: [&mut [f64]; F]| {
-        let len = o[0].len();
-        for k in 0..len {
-            let p = start + k;
-            let sx = ax.coord(x[p]);
-            let sy = ay.coord(y[p]);
-            if !(sx.is_finite() && sy.is_finite()) {
-                for of in o.iter_mut() {
-                    of[k] = f64::NAN;
-                }
-                continue;
-            }
-            if !(within(sx) && within(sy)) {
-                // Far outside a free grid: the field is zero there.
-                for of in o.iter_mut() {
-                    of[k] = 0.0;
-                }
-                continue;
-            }
-            let (i0, wx) = m4::stencil(sx);
-            let (j0, wy) = m4::stencil(sy);
-            let mut acc = [0.0f64; F];
-            if i0 >= 0 && j0 >= 0 && i0 + 3 < nx as i64 && j0 + 3 < ny as i64 {
-                // Interior (the common case): 4 contiguous rows of 4 nodes.
-                let base = i0 as usize + nx * j0 as usize;
-                for (f, fld) in fields.iter().enumerate() {
-                    let mut a = 0.0;
-                    for (b, wyb) in wy.iter().enumerate() {
-                        let r = &fld[base + b * nx..base + b * nx + 4];
-                        a += wyb * (wx[0] * r[0] + wx[1] * r[1] + wx[2] * r[2] + wx[3] * r[3]);
-                    }
-                    acc[f] = a;
-                }
+        let end = start + o[0].len();
+        let (xb, yb) = (&x[start..end], &y[start..end]);
+        match isa {
+            // SAFETY: `isa` was detected at run time.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { gather_block_2d_avx512(ax, ay, &fields, xb, yb, &mut o) },
+            // SAFETY: as above.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => unsafe { gather_block_2d_avx2(ax, ay, &fields, xb, yb, &mut o) },
+            _ => gather_block_2d::<F, false>(ax, ay, &fields, xb, yb, &mut o),
+        }
+    });
+}
+
+/// M2P for particles that sit on lattice nodes of `grid` (e.g. just emitted
+/// by remeshing onto a lattice-aligned grid of the same spacing): M4' is
+/// interpolating (weights `[0, 1, 0, 0]` at a node), so the M2P of such a
+/// particle is the field value at its node, read here directly. Cost per
+/// particle: 2 position loads and one load per field, instead of 16 loads
+/// and multiply-adds per field plus the weights. Equal to [`m2p_2d`] up to
+/// the round-off of the grid coordinates (`O(1e-16)` relative). Nodes
+/// outside a free grid read as zero; non-finite positions give NaN.
+pub fn m2p_2d_at_nodes<const F: usize>(
+    grid: &GridSpec2,
+    bc: Boundary,
+    fields: [&[f64]; F],
+    x: &[f64],
+    y: &[f64],
+    outs: [&mut [f64]; F],
+) {
+    assert_eq!(x.len(), y.len());
+    for f in &fields {
+        assert_eq!(f.len(), grid.len(), "M2P field has wrong size");
+    }
+    for o in &outs {
+        assert_eq!(o.len(), x.len(), "M2P output has wrong size");
+    }
+    let ax = Axis::new(grid.x0, grid.h, grid.nx, bc);
+    let ay = Axis::new(grid.y0, grid.h, grid.ny, bc);
+    let (nx, ny) = (grid.nx as i64, grid.ny as i64);
+    let periodic = bc == Boundary::Periodic;
+    for_each_block(outs, M2P_BLOCK, &|start, o: [&mut [f64]; F]| {
+        for k in 0..o[0].len() {
+            let (sx, sy) = (ax.coord(x[start + k]), ay.coord(y[start + k]));
+            let node = if !(sx.is_finite() && sy.is_finite()) {
+                Err(f64::NAN)
+            } else if !(within(sx) && within(sy)) {
+                Err(0.0)
             } else {
-                // Wrapped (periodic) or clipped (free) stencil.
-                let (ix, wx) = ax.gather_stencil(sx);
-                let (iy, wy) = ay.gather_stencil(sy);
-                for b in 0..4 {
-                    let row = iy[b] * nx;
-                    for (f, fld) in fields.iter().enumerate() {
-                        let v = wx[0] * fld[row + ix[0]]
-                            + wx[1] * fld[row + ix[1]]
-                            + wx[2] * fld[row + ix[2]]
-                            + wx[3] * fld[row + ix[3]];
-                        acc[f] += wy[b] * v;
-                    }
+                let (mut i, mut j) = (m4::floor_i64(sx + 0.5), m4::floor_i64(sy + 0.5));
+                if periodic {
+                    // Wrapped coordinates are in [0, n): rounding may give n.
+                    i %= nx;
+                    j %= ny;
                 }
-            }
+                if (0..nx).contains(&i) && (0..ny).contains(&j) {
+                    Ok((i + nx * j) as usize)
+                } else {
+                    Err(0.0)
+                }
+            };
             for f in 0..F {
-                o[f][k] = acc[f];
+                o[f][k] = match node {
+                    Ok(n) => fields[f][n],
+                    Err(v) => v,
+                };
             }
         }
     });
@@ -1009,6 +1437,84 @@ mod tests {
             let sa: f64 = a.iter().sum();
             let sq: f64 = q.iter().sum();
             assert!((sa - sq).abs() < 1e-10, "{bc:?}: total {sa} vs {sq}");
+        }
+    }
+
+    /// The blocked 2D M2P (vectorised interior blocks, per-particle
+    /// fallback near edges) equals the per-particle gather, and the P2M's
+    /// running `max_abs` is the largest |output|.
+    #[test]
+    fn blocked_m2p_matches_per_particle_gather() {
+        let mut r = SplitMix64::new(5);
+        let g = GridSpec2::new(0.0, 0.0, 0.01, 90, 70);
+        let field: Vec<f64> = (0..g.len()).map(|_| r.uniform(-1.0, 1.0)).collect();
+        let (mut x, mut y) = (Vec::new(), Vec::new());
+        // Lattice order over the whole grid (interior blocks and blocks
+        // with particles at or beyond the edge), jittered.
+        for j in 0..g.ny {
+            for i in 0..g.nx {
+                x.push((i as f64 + r.uniform(-0.7, 0.7)) * g.h);
+                y.push((j as f64 + r.uniform(-0.7, 0.7)) * g.h);
+            }
+        }
+        for bc in [Boundary::Free, Boundary::Periodic] {
+            let (ax, ay) = (
+                Axis::new(g.x0, g.h, g.nx, bc),
+                Axis::new(g.y0, g.h, g.ny, bc),
+            );
+            let mut u = vec![0.0; x.len()];
+            let mut v = vec![0.0; x.len()];
+            m2p_2d(&g, bc, [&field, &field], &x, &y, [&mut u, &mut v]);
+            for p in 0..x.len() {
+                let [e] = gather_one_2d(ax, ay, &[&field[..]], ax.coord(x[p]), ay.coord(y[p]));
+                assert!(
+                    (u[p] - e).abs() < 1e-13,
+                    "{bc:?} particle {p}: {} vs {e}",
+                    u[p]
+                );
+                assert_eq!(u[p], v[p]);
+            }
+        }
+        let q: Vec<f64> = (0..x.len()).map(|_| r.uniform(-1.0, 1.0)).collect();
+        let mut out = vec![0.0; g.len()];
+        let mut p2m = P2m::new();
+        p2m.p2m_2d(&g, Boundary::Periodic, &x, &y, &q, &mut out);
+        let m = out.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        assert_eq!(p2m.max_abs(), m);
+    }
+
+    /// Particles on lattice nodes: the direct read equals the M2P, also for
+    /// nodes outside a free grid (zero) and wrapped periodic ones.
+    #[test]
+    fn m2p_at_nodes_equals_m2p_on_the_lattice() {
+        let mut r = SplitMix64::new(8);
+        let h = 0.05;
+        let g = GridSpec2::new(-40.0 * h, 10.0 * h, h, 48, 40);
+        let field: Vec<f64> = (0..g.len()).map(|_| r.uniform(-1.0, 1.0)).collect();
+        let (mut x, mut y) = (Vec::new(), Vec::new());
+        for j in -3..g.ny as i64 + 3 {
+            for i in -3..g.nx as i64 + 3 {
+                x.push(g.x0 + i as f64 * h);
+                y.push(g.y0 + j as f64 * h);
+            }
+        }
+        x.push(f64::NAN);
+        y.push(0.0);
+        for bc in [Boundary::Free, Boundary::Periodic] {
+            let mut a = vec![0.0; x.len()];
+            let mut b = vec![0.0; x.len()];
+            m2p_2d(&g, bc, [&field], &x, &y, [&mut a]);
+            m2p_2d_at_nodes(&g, bc, [&field], &x, &y, [&mut b]);
+            let n = x.len() - 1;
+            for p in 0..n {
+                assert!(
+                    (a[p] - b[p]).abs() < 1e-13,
+                    "{bc:?} node {p}: {} vs {}",
+                    a[p],
+                    b[p]
+                );
+            }
+            assert!(b[n].is_nan());
         }
     }
 

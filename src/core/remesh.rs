@@ -13,6 +13,11 @@
 //!
 //! New particles are emitted in lattice order (y slow, x fast), which keeps
 //! the next P2M's strip sort cheap and its memory accesses sequential.
+//!
+//! Cost of [`Remesher2::remesh`]: one P2M (which also yields `max |W|`),
+//! one pass over the nodes that counts the kept ones per row and zeroes
+//! the dropped ones, and one that writes the particles (and their bounding
+//! box, [`Remesher2::emitted_bounds`]).
 
 use crate::core::grid::GridSpec2;
 use crate::core::interpolation::{Boundary, P2m};
@@ -39,7 +44,11 @@ pub struct RemeshStats {
 pub struct Remesher2 {
     p2m: P2m,
     nodal: Vec<f64>,
+    /// `max |nodal|`, known from the deposit until `nodal_mut` is called.
+    max_abs: Option<f64>,
     row_counts: Vec<usize>,
+    /// Bounding box of the last emitted particles.
+    bounds: Option<[f64; 4]>,
 }
 
 /// Output particle arrays (structure of arrays), reused between calls.
@@ -93,7 +102,9 @@ impl Remesher2 {
         w: &[f64],
     ) -> usize {
         self.nodal.resize(grid.len(), 0.0);
-        self.p2m.p2m_2d(grid, bc, x, y, w, &mut self.nodal)
+        let bad = self.p2m.p2m_2d(grid, bc, x, y, w, &mut self.nodal);
+        self.max_abs = Some(self.p2m.max_abs());
+        bad
     }
 
     /// Second half of [`Remesher2::remesh`]: particles from the nodal weights.
@@ -107,16 +118,39 @@ impl Remesher2 {
         cutoff: f64,
         out: &mut ParticleBuffers2,
     ) -> RemeshStats {
-        let stats = particles_from_nodes(grid, &self.nodal, cutoff, &mut self.row_counts, out);
-        let thr = cutoff.max(0.0) * stats.max_abs_weight;
-        self.nodal.par_chunks_mut(8192).for_each(|c| {
-            for v in c {
+        let max_abs = self.max_abs.take().unwrap_or_else(|| max_abs(&self.nodal));
+        let nx = grid.nx.max(1);
+        let thr = cutoff.max(0.0) * max_abs;
+        // Count pass, zeroing the dropped nodes while each row is in cache.
+        let rows = self.nodal.par_chunks_mut(nx).map(|row| {
+            let c = count_row(row, thr);
+            for v in row.iter_mut() {
                 if v.abs() <= thr {
                     *v = 0.0;
                 }
             }
+            c
         });
+        let dropped = count_rows(grid, rows, &mut self.row_counts);
+        let (stats, nodes) = fill_counted(
+            grid,
+            &self.nodal,
+            thr,
+            max_abs,
+            dropped,
+            &self.row_counts,
+            out,
+        );
+        self.bounds = nodes.to_bounds(grid);
         stats
+    }
+
+    /// Bounding box `[xmin, xmax, ymin, ymax]` of the particles of the last
+    /// [`Remesher2::emit`] (None if it created none), found while creating
+    /// them: equal to the min/max of their positions without a pass over
+    /// them.
+    pub fn emitted_bounds(&self) -> Option<[f64; 4]> {
+        self.bounds
     }
 
     /// Nodal weights of the last deposit.
@@ -126,6 +160,7 @@ impl Remesher2 {
 
     /// Mutable nodal weights of the last deposit.
     pub fn nodal_mut(&mut self) -> &mut Vec<f64> {
+        self.max_abs = None;
         &mut self.nodal
     }
 }
@@ -141,30 +176,82 @@ pub fn particles_from_nodes(
     out: &mut ParticleBuffers2,
 ) -> RemeshStats {
     assert_eq!(nodal.len(), grid.len());
-    let nx = grid.nx;
-    let max_abs = nodal
-        .par_chunks(8192)
-        .map(|c| c.iter().fold(0.0f64, |m, v| m.max(v.abs())))
-        .reduce(|| 0.0, f64::max);
+    let max_abs = max_abs(nodal);
     let thr = cutoff.max(0.0) * max_abs;
+    let rows = nodal
+        .par_chunks(grid.nx.max(1))
+        .map(|row| count_row(row, thr));
+    let dropped = count_rows(grid, rows, row_counts);
+    fill_counted(grid, nodal, thr, max_abs, dropped, row_counts, out).0
+}
+
+/// Range of node indices `[imin, imax] x [jmin, jmax]` (empty: min > max).
+#[derive(Clone, Copy, Debug)]
+struct NodeRange([usize; 4]);
+
+impl NodeRange {
+    const EMPTY: Self = Self([usize::MAX, 0, usize::MAX, 0]);
+
+    fn merge(self, o: Self) -> Self {
+        let (a, b) = (self.0, o.0);
+        Self([
+            a[0].min(b[0]),
+            a[1].max(b[1]),
+            a[2].min(b[2]),
+            a[3].max(b[3]),
+        ])
+    }
+
+    /// Positions of the extreme nodes, computed as the particles' are.
+    fn to_bounds(self, grid: &GridSpec2) -> Option<[f64; 4]> {
+        let [i0, i1, j0, j1] = self.0;
+        (i0 <= i1 && j0 <= j1).then_some([
+            grid.x0 + i0 as f64 * grid.h,
+            grid.x0 + i1 as f64 * grid.h,
+            grid.y0 + j0 as f64 * grid.h,
+            grid.y0 + j1 as f64 * grid.h,
+        ])
+    }
+}
+
+/// `max |v|` (parallel).
+fn max_abs(v: &[f64]) -> f64 {
+    v.par_chunks(8192)
+        .map(|c| c.iter().fold(0.0f64, |m, v| m.max(v.abs())))
+        .reduce(|| 0.0, f64::max)
+}
+
+/// Kept nodes of a row (`|v| > thr`) and the weight and |weight| dropped.
+#[inline]
+fn count_row(row: &[f64], thr: f64) -> (usize, f64, f64) {
+    let mut k = 0;
+    let mut d = 0.0;
+    let mut da = 0.0;
+    for &v in row {
+        if v.abs() > thr {
+            k += 1;
+        } else {
+            d += v;
+            da += v.abs();
+        }
+    }
+    (k, d, da)
+}
+
+/// Row offsets of the particles (`row_counts[j]`: first particle of row
+/// `j`) from the per-row [`count_row`] results `rows`; returns the weight and
+/// |weight| dropped.
+fn count_rows(
+    grid: &GridSpec2,
+    rows: impl IndexedParallelIterator<Item = (usize, f64, f64)>,
+    row_counts: &mut Vec<usize>,
+) -> (f64, f64) {
     row_counts.clear();
     row_counts.resize(grid.ny + 1, 0);
-    // Count kept nodes per row (row_counts[j + 1]) and the dropped weight.
-    let (dropped, dropped_abs) = row_counts[1..]
+    let dropped = row_counts[1..]
         .par_iter_mut()
-        .zip(nodal.par_chunks(nx.max(1)))
-        .map(|(c, row)| {
-            let mut k = 0;
-            let mut d = 0.0;
-            let mut da = 0.0;
-            for &v in row {
-                if v.abs() > thr {
-                    k += 1;
-                } else {
-                    d += v;
-                    da += v.abs();
-                }
-            }
+        .zip(rows)
+        .map(|(c, (k, d, da))| {
             *c = k;
             (d, da)
         })
@@ -172,24 +259,40 @@ pub fn particles_from_nodes(
     for j in 0..grid.ny {
         row_counts[j + 1] += row_counts[j];
     }
+    dropped
+}
+
+/// Particles at the nodes with `|nodal| > thr`, rows at the offsets
+/// `row_counts` ([`count_rows`]).
+fn fill_counted(
+    grid: &GridSpec2,
+    nodal: &[f64],
+    thr: f64,
+    max_abs: f64,
+    (dropped, dropped_abs): (f64, f64),
+    row_counts: &[usize],
+    out: &mut ParticleBuffers2,
+) -> (RemeshStats, NodeRange) {
     let total = row_counts[grid.ny];
     out.x.resize(total, 0.0);
     out.y.resize(total, 0.0);
     out.w.resize(total, 0.0);
-    fill_rows(
+    let nodes = fill_rows(
         grid, nodal, thr, row_counts, 0, grid.ny, &mut out.x, &mut out.y, &mut out.w,
     );
-    RemeshStats {
+    let stats = RemeshStats {
         created: total,
         dropped_weight: dropped,
         dropped_abs_weight: dropped_abs,
         max_abs_weight: max_abs,
         incomplete: 0,
-    }
+    };
+    (stats, nodes)
 }
 
 /// Fills the particles of rows `[j0, j1)` into the given output slices
-/// (which start at `offsets[j0]`), splitting recursively with rayon::join.
+/// (which start at `offsets[j0]`), splitting recursively with rayon::join;
+/// returns the range of the nodes that got particles.
 #[allow(clippy::too_many_arguments)]
 fn fill_rows(
     grid: &GridSpec2,
@@ -201,12 +304,14 @@ fn fill_rows(
     x: &mut [f64],
     y: &mut [f64],
     w: &mut [f64],
-) {
+) -> NodeRange {
     let nx = grid.nx;
     if j1 - j0 <= 8 || offsets[j1] - offsets[j0] < 4096 {
         let mut k = 0;
+        let mut range = NodeRange::EMPTY;
         for j in j0..j1 {
             let yj = grid.y0 + j as f64 * grid.h;
+            let k_row = k;
             for (i, &v) in nodal[j * nx..(j + 1) * nx].iter().enumerate() {
                 if v.abs() > thr {
                     x[k] = grid.x0 + i as f64 * grid.h;
@@ -215,19 +320,25 @@ fn fill_rows(
                     k += 1;
                 }
             }
+            if k > k_row {
+                // Rows are filled left to right: first and last are extreme.
+                let col = |p: usize| ((x[p] - grid.x0) / grid.h).round() as usize;
+                range = range.merge(NodeRange([col(k_row), col(k - 1), j, j]));
+            }
         }
         debug_assert_eq!(k, offsets[j1] - offsets[j0]);
-        return;
+        return range;
     }
     let jm = (j0 + j1) / 2;
     let split = offsets[jm] - offsets[j0];
     let (xa, xb) = x.split_at_mut(split);
     let (ya, yb) = y.split_at_mut(split);
     let (wa, wb) = w.split_at_mut(split);
-    rayon::join(
+    let (a, b) = rayon::join(
         || fill_rows(grid, nodal, thr, offsets, j0, jm, xa, ya, wa),
         || fill_rows(grid, nodal, thr, offsets, jm, j1, xb, yb, wb),
     );
+    a.merge(b)
 }
 
 #[cfg(test)]
@@ -301,6 +412,13 @@ mod tests {
             s8.dropped_abs_weight
                 <= 1e-8 * s8.max_abs_weight * (s.created - s8.created) as f64 + 1e-300
         );
+        // The bounds found while emitting are those of the particles.
+        let mm = |v: &[f64]| {
+            let lo = v.iter().fold(f64::INFINITY, |m, &a| m.min(a));
+            (lo, v.iter().fold(f64::NEG_INFINITY, |m, &a| m.max(a)))
+        };
+        let ((x0, x1), (y0, y1)) = (mm(&out.x), mm(&out.y));
+        assert_eq!(rm.emitted_bounds(), Some([x0, x1, y0, y1]));
         // Particles sit on lattice nodes of the grid.
         for p in 0..out.x.len() {
             let (sx, sy) = grid.coords(out.x[p], out.y[p]);

@@ -38,9 +38,13 @@
 //! Free-space grids are rebuilt every stage to cover the particles plus
 //! `margin` cells, lattice aligned and with sticky FFT-friendly sizes
 //! ([`GridSpec2::covering_sticky`]), so the cached Poisson plans are reused
-//! while the vorticity moves and grows. Right after remeshing the particles
-//! *are* the lattice, so the first RK stage of the next step takes the grid
-//! vorticity from the remeshing nodal field instead of a P2M.
+//! while the vorticity moves and grows; the bounding box of the particles
+//! comes from the pass that wrote their positions (RK update, particle
+//! creation), so no separate min/max pass is made. Right after remeshing the
+//! particles *are* the lattice, so the first RK stage of the next step takes
+//! the grid vorticity from the remeshing nodal field instead of a P2M, and
+//! the particle velocity is the nodal velocity read at each particle's node
+//! ([`m2p_2d_at_nodes`]) instead of an M2P.
 //!
 //! A guard checks every step for non-finite values, circulation drift,
 //! linear/angular impulse drift (free space), growth of max |omega| and of
@@ -49,9 +53,9 @@
 //!
 //! Cost per step (VIC): 3 x (P2M 16 nodes/particle + 2 real 2D FFTs of the
 //! padded `2nx x 2ny` grid in free space + differencing + M2P 16
-//! nodes/particle/field) + one remeshing (P2M + particle creation); the first
-//! P2M is replaced by a copy after remeshing. Measured breakdown: see
-//! `examples/bench_vic.rs`.
+//! nodes/particle/field) + one remeshing (P2M + 2 passes over the nodes);
+//! after remeshing the first stage's P2M is a copy and its M2P one read per
+//! field and particle. MEASURED
 
 use crate::core::biot_savart::{
     biot_savart_2d, biot_savart_2d_with_gradient, max_gradient_norm, Blobs,
@@ -60,9 +64,8 @@ use crate::core::finite_difference::{
     curl_of_stream_function, diffuse_heun, laplacian, max_velocity_gradient, FdOrder,
 };
 use crate::core::fmm2d::{Fmm2d, FmmParams};
-use crate::core::grid::{copy_lattice_window, GridSpec2};
-use crate::core::interpolation::{m2p_2d, Boundary, P2m};
-use crate::core::parallel::for_each_block;
+use crate::core::grid::{copy_lattice_window, min_max_finite, GridSpec2};
+use crate::core::interpolation::{m2p_2d, m2p_2d_at_nodes, Boundary, P2m};
 use crate::core::poisson::{FreeSpacePoissonCache, PeriodicPoisson2};
 use crate::core::remesh::{particles_from_nodes, ParticleBuffers2, RemeshStats, Remesher2};
 use crate::core::treecode2d::Treecode2d;
@@ -680,18 +683,21 @@ impl RhsEngine {
         y: &[f64],
         gamma: &[f64],
         lattice: Option<(&GridSpec2, &[f64])>,
+        bounds: Option<Bounds>,
     ) -> Result<GridSpec2, GuardFailure> {
         let t0 = Instant::now();
         let grid = match cfg.periodic_grid() {
             Some(g) => g,
             None => {
                 let prev = self.grid.map(|g| (g.nx, g.ny));
-                GridSpec2::covering_sticky(x, y, cfg.h, cfg.margin, prev).ok_or(
-                    GuardFailure::NonFinite {
-                        step,
-                        quantity: "particle position",
-                    },
-                )?
+                match bounds {
+                    Some(b) => GridSpec2::covering_sticky_box(b, cfg.h, cfg.margin, prev),
+                    None => GridSpec2::covering_sticky(x, y, cfg.h, cfg.margin, prev),
+                }
+                .ok_or(GuardFailure::NonFinite {
+                    step,
+                    quantity: "particle position",
+                })?
             }
         };
         if grid.len() > cfg.guard.max_grid_nodes {
@@ -738,6 +744,7 @@ impl RhsEngine {
         dg: &mut [f64],
         want_grad: bool,
         lattice: Option<(&GridSpec2, &[f64])>,
+        bounds: Option<Bounds>,
     ) -> Result<f64, GuardFailure> {
         if x.is_empty() {
             return Ok(0.0);
@@ -749,7 +756,7 @@ impl RhsEngine {
         let bc = cfg.boundary();
         let mut max_grad = f64::NAN;
         let grid = if needs_grid {
-            Some(self.deposit_vorticity(cfg, step, x, y, gamma, lattice)?)
+            Some(self.deposit_vorticity(cfg, step, x, y, gamma, lattice, bounds)?)
         } else {
             None
         };
@@ -794,17 +801,28 @@ impl RhsEngine {
                     max_grad = max_velocity_gradient(&self.ug, &self.vg, g.nx, g.ny, g.h, bc);
                 }
                 let t2 = Instant::now();
-                if viscous {
-                    m2p_2d(
+                // Lattice particles (first stage after remeshing) sit on
+                // nodes of `g`: their M2P is a read of the nodal values.
+                let on_nodes = lattice.is_some();
+                match (viscous, on_nodes) {
+                    (true, false) => m2p_2d(
                         &g,
                         bc,
                         [&self.ug, &self.vg, &self.lap],
                         x,
                         y,
                         [u, v, &mut *dg],
-                    );
-                } else {
-                    m2p_2d(&g, bc, [&self.ug, &self.vg], x, y, [u, v]);
+                    ),
+                    (true, true) => m2p_2d_at_nodes(
+                        &g,
+                        bc,
+                        [&self.ug, &self.vg, &self.lap],
+                        x,
+                        y,
+                        [u, v, &mut *dg],
+                    ),
+                    (false, false) => m2p_2d(&g, bc, [&self.ug, &self.vg], x, y, [u, v]),
+                    (false, true) => m2p_2d_at_nodes(&g, bc, [&self.ug, &self.vg], x, y, [u, v]),
                 }
                 self.timings.poisson += (t1 - t0).as_secs_f64();
                 self.timings.differencing += (t2 - t1).as_secs_f64();
@@ -894,13 +912,63 @@ impl RhsEngine {
     }
 }
 
+/// Bounding box `[xmin, xmax, ymin, ymax]` of particle positions, NaN when
+/// some position is not finite (then no grid covers them).
+type Bounds = [f64; 4];
+
+/// Bounds of no particle (the identity of [`merge_bounds`]).
+const NO_BOUNDS: Bounds = [
+    f64::INFINITY,
+    f64::NEG_INFINITY,
+    f64::INFINITY,
+    f64::NEG_INFINITY,
+];
+
+fn merge_bounds(a: Bounds, b: Bounds) -> Bounds {
+    // NaN (non-finite positions) must survive the merge.
+    let lo = |p: f64, q: f64| {
+        if p.is_nan() || q.is_nan() {
+            f64::NAN
+        } else {
+            p.min(q)
+        }
+    };
+    let hi = |p: f64, q: f64| {
+        if p.is_nan() || q.is_nan() {
+            f64::NAN
+        } else {
+            p.max(q)
+        }
+    };
+    [
+        lo(a[0], b[0]),
+        hi(a[1], b[1]),
+        lo(a[2], b[2]),
+        hi(a[3], b[3]),
+    ]
+}
+
+/// Bounds of one block of positions (just written, so in cache).
+fn block_bounds(x: &[f64], y: &[f64]) -> Bounds {
+    let (x0, x1, fx) = min_max_finite(x);
+    let (y0, y1, fy) = min_max_finite(y);
+    if fx && fy {
+        [x0, x1, y0, y1]
+    } else {
+        [f64::NAN; 4]
+    }
+}
+
 /// One step of the low-storage Williamson RK3 on `state = (x, y, Gamma)`
 /// with registers `q` and rates `f`: for stage `s`,
-/// `q = A_s q + dt f(state); state += B_s q`. `rhs(state, f)` evaluates the
-/// rates; if `first_ready`, `f` already holds the rates at the initial state
+/// `q = A_s q + dt f(state); state += B_s q`. `rhs(state, f, bounds)`
+/// evaluates the rates; `bounds` is the bounding box of the positions, found
+/// by the update that wrote them (None for the initial state). If
+/// `first_ready`, `f` already holds the rates at the initial state
 /// (computed for the time-step estimate) and stage 1 reuses them. With
 /// `update_gamma == false` the circulation rate is known to vanish and
 /// `Gamma`, `q_Gamma` are not touched (a third less memory traffic).
+/// Returns the bounds of the final positions.
 #[allow(clippy::too_many_arguments)]
 fn rk3_step<E>(
     dt: f64,
@@ -909,16 +977,18 @@ fn rk3_step<E>(
     f: [&mut Vec<f64>; 3],
     first_ready: bool,
     update_gamma: bool,
-    mut rhs: impl FnMut([&[f64]; 3], [&mut [f64]; 3]) -> Result<(), E>,
-) -> Result<(), E> {
+    mut rhs: impl FnMut([&[f64]; 3], [&mut [f64]; 3], Option<Bounds>) -> Result<(), E>,
+) -> Result<Bounds, E> {
     let [sx, sy, sg] = state;
     let [qx, qy, qg] = q;
     let [fx, fy, fg] = f;
+    let mut bounds = None;
     for stage in 0..3 {
         if stage > 0 || !first_ready {
             rhs(
                 [&sx[..], &sy[..], &sg[..]],
                 [&mut fx[..], &mut fy[..], &mut fg[..]],
+                bounds,
             )?;
         }
         let (a, b) = (RK3_A[stage], RK3_B[stage]);
@@ -929,35 +999,34 @@ fn rk3_step<E>(
                 x[k] += b * q[k];
             }
         };
-        if update_gamma {
-            for_each_block(
-                [
-                    &mut sx[..],
-                    &mut sy[..],
-                    &mut sg[..],
-                    &mut qx[..],
-                    &mut qy[..],
-                    &mut qg[..],
-                ],
-                PARTICLE_BLOCK,
-                &|start, [x, y, g, qx, qy, qg]| {
-                    axpy(start, x, qx, fx);
-                    axpy(start, y, qy, fy);
-                    axpy(start, g, qg, fg);
-                },
-            );
+        // One pass per stage: the update, and the bounds of the new
+        // positions (for the next covering grid) while they are in cache.
+        let bs = PARTICLE_BLOCK;
+        let xy = sx
+            .par_chunks_mut(bs)
+            .zip(sy.par_chunks_mut(bs))
+            .zip(qx.par_chunks_mut(bs))
+            .zip(qy.par_chunks_mut(bs))
+            .enumerate();
+        bounds = Some(if update_gamma {
+            xy.zip(sg.par_chunks_mut(bs).zip(qg.par_chunks_mut(bs)))
+                .map(|((c, (((x, y), qx), qy)), (g, qg))| {
+                    axpy(c * bs, x, qx, fx);
+                    axpy(c * bs, y, qy, fy);
+                    axpy(c * bs, g, qg, fg);
+                    block_bounds(x, y)
+                })
+                .reduce(|| NO_BOUNDS, merge_bounds)
         } else {
-            for_each_block(
-                [&mut sx[..], &mut sy[..], &mut qx[..], &mut qy[..]],
-                PARTICLE_BLOCK,
-                &|start, [x, y, qx, qy]| {
-                    axpy(start, x, qx, fx);
-                    axpy(start, y, qy, fy);
-                },
-            );
-        }
+            xy.map(|(c, (((x, y), qx), qy))| {
+                axpy(c * bs, x, qx, fx);
+                axpy(c * bs, y, qy, fy);
+                block_bounds(x, y)
+            })
+            .reduce(|| NO_BOUNDS, merge_bounds)
+        });
     }
-    Ok(())
+    Ok(bounds.unwrap_or(NO_BOUNDS))
 }
 
 /// The 2D vortex particle solver. See the module documentation.
@@ -1155,6 +1224,8 @@ impl VortexSolver2 {
         self.v.resize(n, 0.0);
         self.dgamma.resize(n, 0.0);
         let lattice = self.lattice.as_ref().map(|g| (g, self.remesher.nodal()));
+        // Lattice particles: their bounds were found while emitting them.
+        let bounds = self.lattice.and(self.remesher.emitted_bounds());
         let g = self.engine.eval(
             &self.cfg,
             self.steps,
@@ -1166,6 +1237,7 @@ impl VortexSolver2 {
             &mut self.dgamma,
             true,
             lattice,
+            bounds,
         )?;
         self.max_grad = g;
         self.rates_valid = true;
@@ -1260,7 +1332,7 @@ impl VortexSolver2 {
             |t: &PhaseTimings| t.grid + t.p2m + t.poisson + t.differencing + t.m2p + t.direct;
         let before = busy(&self.engine.timings);
         let t_rk = Instant::now();
-        {
+        let bounds = {
             let Self {
                 cfg,
                 x,
@@ -1282,13 +1354,13 @@ impl VortexSolver2 {
                 [u, v, dgamma],
                 true,
                 update_gamma,
-                |[px, py, pg], [fu, fv, fg]| {
+                |[px, py, pg], [fu, fv, fg], bounds| {
                     engine
-                        .eval(cfg, step, px, py, pg, fu, fv, fg, false, None)
+                        .eval(cfg, step, px, py, pg, fu, fv, fg, false, None, bounds)
                         .map(|_| ())
                 },
-            )?;
-        }
+            )?
+        };
         self.engine.timings.update +=
             t_rk.elapsed().as_secs_f64() - (busy(&self.engine.timings) - before);
         self.rates_valid = false;
@@ -1298,7 +1370,7 @@ impl VortexSolver2 {
 
         let t_remesh = Instant::now();
         let remesh = if self.cfg.remesh {
-            Some(self.remesh_and_diffuse(self.cfg.nu * dt)?)
+            Some(self.remesh_and_diffuse(self.cfg.nu * dt, Some(bounds))?)
         } else {
             if let Some(g) = self.cfg.periodic_grid() {
                 wrap_into_box(&g, &mut self.x, &mut self.y);
@@ -1397,12 +1469,17 @@ impl VortexSolver2 {
     /// Remeshes now without diffusion (done automatically, with diffusion,
     /// after each step when `config.remesh`).
     pub fn remesh(&mut self) -> Result<RemeshStats, GuardFailure> {
-        self.remesh_and_diffuse(0.0)
+        self.remesh_and_diffuse(0.0, None)
     }
 
     /// P2M onto the lattice, `nu_dt > 0`: one Heun diffusion step on it,
     /// then particles at the significant nodes.
-    fn remesh_and_diffuse(&mut self, nu_dt: f64) -> Result<RemeshStats, GuardFailure> {
+    /// `bounds`: of the positions, if known.
+    fn remesh_and_diffuse(
+        &mut self,
+        nu_dt: f64,
+        bounds: Option<Bounds>,
+    ) -> Result<RemeshStats, GuardFailure> {
         let step = self.steps;
         if self.x.is_empty() {
             return Ok(RemeshStats {
@@ -1415,14 +1492,17 @@ impl VortexSolver2 {
         }
         // Free grids keep `margin >= 4` empty cells: 2 for the M4' support
         // and 2 for the spreading of the Heun step, so no flux leaves.
+        let (h, margin) = (self.cfg.h, self.cfg.margin);
         let grid = match self.cfg.periodic_grid() {
             Some(g) => g,
-            None => GridSpec2::covering(&self.x, &self.y, self.cfg.h, self.cfg.margin).ok_or(
-                GuardFailure::NonFinite {
-                    step,
-                    quantity: "particle position",
-                },
-            )?,
+            None => match bounds {
+                Some([x0, x1, y0, y1]) => GridSpec2::covering_box(x0, x1, y0, y1, h, margin),
+                None => GridSpec2::covering(&self.x, &self.y, h, margin),
+            }
+            .ok_or(GuardFailure::NonFinite {
+                step,
+                quantity: "particle position",
+            })?,
         };
         if grid.len() > self.cfg.guard.max_grid_nodes {
             return Err(GuardFailure::GridTooLarge {
@@ -1474,6 +1554,7 @@ impl VortexSolver2 {
             &self.y,
             &self.gamma,
             lattice,
+            None,
         )?;
         Ok((g, &self.engine.omega))
     }
@@ -1505,14 +1586,25 @@ impl VortexSolver2 {
             m: 0.0,
             finite: true,
         };
+        let merge = |p: Acc, q: Acc| Acc {
+            c: p.c + q.c,
+            a: p.a + q.a,
+            ix: p.ix + q.ix,
+            iy: p.iy + q.iy,
+            ang: p.ang + q.ang,
+            aang: p.aang + q.aang,
+            z: p.z + q.z,
+            m: p.m.max(q.m),
+            finite: p.finite && q.finite,
+        };
         let acc = self
             .x
             .par_chunks(PARTICLE_BLOCK)
             .zip(self.y.par_chunks(PARTICLE_BLOCK))
             .zip(self.gamma.par_chunks(PARTICLE_BLOCK))
             .map(|((x, y), g)| {
-                let mut s = zero;
-                for k in 0..x.len() {
+                // 4 interleaved partial sums: independent add chains.
+                let add = |s: &mut Acc, k: usize| {
                     let (px, py, pg) = (x[k], y[k], g[k]);
                     s.c += pg;
                     s.a += pg.abs();
@@ -1522,24 +1614,22 @@ impl VortexSolver2 {
                     s.aang += (px * px + py * py) * pg.abs();
                     s.z += pg * pg;
                     s.m = s.m.max(pg.abs());
-                    s.finite &= px.is_finite() && py.is_finite() && pg.is_finite();
+                    s.finite &= px.is_finite() & py.is_finite() & pg.is_finite();
+                };
+                let mut s = [zero; 4];
+                let n4 = x.len() / 4 * 4;
+                for k in (0..n4).step_by(4) {
+                    for (l, sl) in s.iter_mut().enumerate() {
+                        add(sl, k + l);
+                    }
                 }
-                s
+                for k in n4..x.len() {
+                    add(&mut s[0], k);
+                }
+                let [a, b, c, d] = s;
+                merge(merge(a, b), merge(c, d))
             })
-            .reduce(
-                || zero,
-                |p, q| Acc {
-                    c: p.c + q.c,
-                    a: p.a + q.a,
-                    ix: p.ix + q.ix,
-                    iy: p.iy + q.iy,
-                    ang: p.ang + q.ang,
-                    aang: p.aang + q.aang,
-                    z: p.z + q.z,
-                    m: p.m.max(q.m),
-                    finite: p.finite && q.finite,
-                },
-            );
+            .reduce(|| zero, merge);
         Diagnostics {
             time: self.time,
             step: self.steps,
@@ -1573,6 +1663,7 @@ impl VortexSolver2 {
             &self.y,
             &self.gamma,
             lattice,
+            None,
         )?;
         let e = &mut self.engine;
         e.psi.resize(g.len(), 0.0);
