@@ -1,10 +1,16 @@
 //! Timing of one RK3 step of the free-space VIC solver at ~1e6 particles on a
 //! 1024^2 grid (padded FFTs 2048^2), broken into its parts, and of the direct
 //! Biot-Savart sum at N = 1e4. Run with `cargo run --release --example bench_vic`.
+//!
+//! Last measured (2 shared cores, AVX-512; CPU time per thread, minimum of
+//! 4 runs): P2M 6.3 ms, M2P 6.8 ms, FFT Poisson 22 ms, remesh 10 ms per
+//! call; solver step 119 ms = 1.8 x its FFTs (2.25 x before the blocked
+//! P2M/M2P kernels and the nodal first stage). Wall-clock times on a loaded
+//! machine vary by 2x between runs: compare CPU times.
 use partiflow::core::biot_savart::{biot_savart_2d, biot_savart_2d_with_gradient, Blobs};
 use partiflow::core::finite_difference::{curl_of_stream_function, max_velocity_gradient, FdOrder};
-use partiflow::core::grid::GridSpec2;
-use partiflow::core::interpolation::{m2p_2d, Boundary, P2m};
+use partiflow::core::grid::{copy_lattice_window, GridSpec2};
+use partiflow::core::interpolation::{m2p_2d, m2p_2d_at_nodes, Boundary, P2m};
 use partiflow::core::poisson::FreeSpacePoisson2;
 use partiflow::core::remesh::{ParticleBuffers2, Remesher2};
 use partiflow::core::rng::SplitMix64;
@@ -123,8 +129,22 @@ fn main() {
     let t_remesh = best_of(reps, || {
         rm.remesh(&grid, Boundary::Free, &x, &y, &g, cfg.cutoff, &mut out)
     });
+    // Right after remeshing (the solver's first stage) the particles sit on
+    // the lattice: the P2M is a copy of the nodal field and the M2P a read
+    // of the nodal velocity.
+    let lattice = grid;
+    let nodal = omega.clone();
+    let t_copy = best_of(reps, || {
+        copy_lattice_window(&lattice, &nodal, &grid, &mut omega, 1.0 / (h * h))
+    });
+    let t_nodes = best_of(reps, || {
+        m2p_2d_at_nodes(&grid, Boundary::Free, [&ug, &vg], &x, &y, [&mut u, &mut v])
+    });
     let add = |a: (f64, f64), b: (f64, f64)| (a.0 + b.0, a.1 + b.1);
-    let stage = add(add(add(add(t_cover, t_p2m), t_fft), t_fd), t_m2p);
+    // The solver finds the covering grids' bounds in the passes that write
+    // the positions: the min/max pass is shown but not counted.
+    let stage = add(add(add(t_p2m, t_fft), t_fd), t_m2p);
+    let stage1 = add(add(add(t_copy, t_fft), t_fd), t_nodes);
     println!("per velocity evaluation: best wall ms | CPU ms / thread (= idle 2-core estimate)");
     let row =
         |name: &str, t: (f64, f64)| println!("  {name:<16}{:8.2} | {:8.2}", 1e3 * t.0, 1e3 * t.1);
@@ -134,9 +154,15 @@ fn main() {
     row("4th-order curl", t_fd);
     row("M2P u,v", t_m2p);
     row("= stage", stage);
+    row("lattice copy", t_copy);
+    row("M2P at nodes", t_nodes);
+    row("= first stage", stage1);
     row("max|grad u|", t_grad);
     row("remesh", t_remesh);
-    let step = add(add((3.0 * stage.0, 3.0 * stage.1), t_grad), t_remesh);
+    let step = add(
+        add(add((2.0 * stage.0, 2.0 * stage.1), stage1), t_grad),
+        t_remesh,
+    );
     println!(
         "sum of parts for one RK3 step: {:.1} | {:.1} ms; FFTs alone {:.1} | {:.1} ms; ratio {:.2} | {:.2}",
         1e3 * step.0,

@@ -55,7 +55,16 @@
 //! padded `2nx x 2ny` grid in free space + differencing + M2P 16
 //! nodes/particle/field) + one remeshing (P2M + 2 passes over the nodes);
 //! after remeshing the first stage's P2M is a copy and its M2P one read per
-//! field and particle. MEASURED
+//! field and particle. Measured with `examples/bench_vic.rs` (779k
+//! particles, 1024^2 grid, padded FFTs 2048^2, 2 threads on a shared
+//! machine; CPU time per thread, minimum of 4 runs): one step 119 ms for
+//! FFTs of 3 x 22 ms, 1.8 x its FFTs (before the blocked P2M/M2P kernels,
+//! the nodal first-stage read and the fused bounds: 159 ms, 2.25 x). Phases
+//! of the quietest run (wall ms, summed over the 3 stages): P2M 19 (2
+//! deposits + 1 copy), FFT 131, differencing 8, M2P 25 (2 gathers + 1 nodal
+//! read), RK update 6, remesh 12, diagnostics 3, covering grids 0. Each
+//! 2D P2M or M2P of 1e6 particles takes about 7 ms of CPU per thread and
+//! is bound by memory traffic rather than arithmetic.
 
 use crate::core::biot_savart::{
     biot_savart_2d, biot_savart_2d_with_gradient, max_gradient_norm, Blobs,
