@@ -6,7 +6,9 @@
 //! 4 runs): P2M 6.3 ms, M2P 6.8 ms, FFT Poisson 22 ms, remesh 10 ms per
 //! call; solver step 119 ms = 1.8 x its FFTs (2.25 x before the blocked
 //! P2M/M2P kernels and the nodal first stage). Wall-clock times on a loaded
-//! machine vary by 2x between runs: compare CPU times.
+//! machine vary by 2x between runs, so the solver step is timed in pairs
+//! with its three FFT solves and the median ratio is reported (three runs:
+//! 1.87-2.01 x wall, 1.88-1.91 x CPU).
 use partiflow::core::biot_savart::{biot_savart_2d, biot_savart_2d_with_gradient, Blobs};
 use partiflow::core::finite_difference::{curl_of_stream_function, max_velocity_gradient, FdOrder};
 use partiflow::core::grid::{copy_lattice_window, GridSpec2};
@@ -191,21 +193,43 @@ fn main() {
     );
     let dt = solver.stable_dt().unwrap().dt;
     solver.step(dt).unwrap(); // warm-up: builds the cached plans
+                              // Each step is followed by its floor, three FFT Poisson solves on a grid
+                              // of the same size, so that both see the same machine load; the ratio
+                              // is taken per pair and the median reported (the machine is shared).
+    assert_eq!(
+        (gs.nx, gs.ny),
+        (grid.nx, grid.ny),
+        "same grid as the FFT timing"
+    );
+    let threads = rayon::current_num_threads() as f64;
     let mut best = f64::INFINITY;
     let mut best_t = None;
-    let c0 = cpu_time();
-    let nsteps = 4;
+    let nsteps = 8;
+    let (mut wall_ratios, mut cpu_ratios, mut step_cpus) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..nsteps {
-        let t = Instant::now();
+        let (t, c0) = (Instant::now(), cpu_time());
         let dt = solver.stable_dt().unwrap().dt;
         let r = solver.step(dt).unwrap();
-        let e = t.elapsed().as_secs_f64();
+        let (e, ec) = (t.elapsed().as_secs_f64(), (cpu_time() - c0) / threads);
+        let (t, c0) = (Instant::now(), cpu_time());
+        for _ in 0..3 {
+            poisson.solve_psi(&omega, &mut psi);
+        }
+        let (f, fc) = (t.elapsed().as_secs_f64(), (cpu_time() - c0) / threads);
+        wall_ratios.push(e / f);
+        cpu_ratios.push(ec / fc);
+        step_cpus.push(ec);
         if e < best {
             best = e;
             best_t = Some(r.timings);
         }
     }
-    let step_cpu = (cpu_time() - c0) / nsteps as f64 / rayon::current_num_threads() as f64;
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let step_cpu = median(&mut step_cpus);
+    let (wall_ratio, cpu_ratio) = (median(&mut wall_ratios), median(&mut cpu_ratios));
     let tm = best_t.unwrap();
     let (gs, _) = solver.grid_vorticity().unwrap();
     println!(
@@ -228,12 +252,12 @@ fn main() {
         1e3 * tm.diagnostics
     );
     println!(
-        "VortexSolver2: one RK3 step (3 evaluations + remesh + diagnostics), {} particles: best wall {:.1} ms = {:.2} x its FFTs; CPU/thread {:.1} ms = {:.2} x",
+        "VortexSolver2: one RK3 step (3 evaluations + remesh + diagnostics), {} particles: best wall {:.1} ms, median CPU/thread {:.1} ms; step / its 3 FFT solves, median of {nsteps} interleaved pairs: wall {wall_ratio:.2} x, CPU {cpu_ratio:.2} x (range {:.2}..{:.2})",
         solver.len(),
         1e3 * best,
-        best / (3.0 * t_fft.0),
         1e3 * step_cpu,
-        step_cpu / (3.0 * t_fft.1)
+        cpu_ratios[0],
+        cpu_ratios[nsteps - 1]
     );
 
     // Direct Biot-Savart, N = 1e4.
