@@ -105,6 +105,36 @@ pub fn accuracy(quick: bool) -> Vec<Sweep> {
                 .collect(),
         });
     }
+    // vortex2d: the fast sums' tolerance at fixed h: the error falls with
+    // the tolerance until it meets the discretisation error (the direct
+    // sum's), the cost grows with the expansion order.
+    let tols: &[f64] = if quick {
+        &[1e-1, 1e-3]
+    } else {
+        &[1e-1, 1e-2, 1e-3, 1e-4, 1e-6, 1e-9]
+    };
+    for velocity in ["fmm", "treecode"] {
+        out.push(Sweep {
+            case: "lamb_oseen_tolerance",
+            solver: "vortex2d",
+            method: velocity.to_string(),
+            error_key: "error_l2",
+            measure: None,
+            variable: "tolerance",
+            expected_order: None,
+            runs: tols
+                .iter()
+                .map(|&tol| {
+                    let scene = format!(
+                        "name = \"bench lamb_oseen tolerance\"\nsolver = \"vortex2d\"\npreset = \"lamb_oseen\"\n\
+                         [params]\nnu = 0.01\nt0 = 25\n[resolution]\nh = 0.125\n[time]\nend = 1.0\ndt = 0.0625\n\
+                         [method]\nvelocity = \"{velocity}\"\ntolerance = {tol:e}\n"
+                    );
+                    (tol, "h=0.125 nu=0.01 t0=25 dt=h/2".to_string(), scene)
+                })
+                .collect(),
+        });
+    }
     let ns: &[usize] = if quick { &[16, 32] } else { &[16, 32, 64, 128] };
     out.push(Sweep {
         case: "taylor_green",
