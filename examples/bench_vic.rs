@@ -300,7 +300,7 @@ fn main() {
         flops / 1e9,
         peak / 1e9,
         rayon::current_num_threads(),
-        partiflow::core::biot_savart::detected_isa(),
+        partiflow::core::isa::detected_isa(),
         100.0 * flops / peak
     );
 }

@@ -23,6 +23,7 @@
 //! time: AVX2 about 5.5e8-6e8 pair interactions per second for velocities,
 //! 3.7e8 with gradients; AVX-512 see the benchmark's output.
 
+use crate::core::isa::{detected_isa, madd, Isa};
 use crate::core::parallel::for_each_block;
 use std::f64::consts::PI;
 
@@ -66,17 +67,6 @@ impl Blobs<'_> {
 #[inline(always)]
 pub fn exp_neg(x: f64) -> f64 {
     exp_neg_with::<false>(x)
-}
-
-/// `a * b + c`, fused into one rounding when `FUSED` (only used where the
-/// CPU has FMA instructions: elsewhere `mul_add` is a slow library call).
-#[inline(always)]
-pub(crate) fn madd<const FUSED: bool>(a: f64, b: f64, c: f64) -> f64 {
-    if FUSED {
-        a.mul_add(b, c)
-    } else {
-        a * b + c
-    }
 }
 
 /// [`exp_neg`] with the multiply-adds fused when `FUSED`.
@@ -305,35 +295,6 @@ unsafe fn gradient_block_avx512(
     acc: &mut [[f64; TARGET_BLOCK]; 6],
 ) {
     gradient_block::<true>(src, inv2s2, cg, xb, yb, acc)
-}
-
-/// Vector instruction set the pair kernels run with.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Isa {
-    /// SSE2, 2 lanes (every x86-64 CPU; the only choice elsewhere).
-    Baseline,
-    /// AVX2, 4 lanes.
-    Avx2,
-    /// AVX-512F with FMA, 8 lanes, multiply-adds fused (results differ
-    /// from the other two in the last bits).
-    Avx512,
-}
-
-/// The widest instruction set this CPU supports (runtime detection, cached
-/// by std).
-pub fn detected_isa() -> Isa {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f")
-            && std::arch::is_x86_feature_detected!("fma")
-        {
-            return Isa::Avx512;
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            return Isa::Avx2;
-        }
-    }
-    Isa::Baseline
 }
 
 /// [`velocity_block`] with the instruction set `isa` (which must be

@@ -35,7 +35,7 @@
 //! hit overlapping nodes, and updating neighbours back to back would chain
 //! every load-add-store through store forwarding. Both are compiled for
 //! AVX2 and AVX-512 (fused multiply-adds) and chosen at run time
-//! ([`crate::core::biot_savart::detected_isa`]). Particles known to sit on
+//! ([`crate::core::isa::detected_isa`]). Particles known to sit on
 //! lattice nodes are gathered by [`m2p_2d_at_nodes`] (one read per field).
 //!
 //! # Boundaries
@@ -48,8 +48,8 @@
 //!   [`crate::core::grid::GridSpec2::covering`]) so nothing is dropped; P2M
 //!   reports how many particles were not deposited entirely.
 
-use crate::core::biot_savart::{detected_isa, madd, Isa};
 use crate::core::grid::{min_max_finite, GridSpec1, GridSpec2, GridSpec3};
+use crate::core::isa::{detected_isa, madd, Isa};
 use crate::core::m4;
 use crate::core::parallel::for_each_block;
 use rayon::prelude::*;
@@ -1142,6 +1142,21 @@ pub fn m2p_1d(grid: &GridSpec1, bc: Boundary, field: &[f64], x: &[f64], out: &mu
     });
 }
 
+/// Panics unless every field has `nodes` values and every output `particles`.
+fn check_m2p_sizes<const F: usize>(
+    nodes: usize,
+    fields: &[&[f64]; F],
+    particles: usize,
+    outs: &[&mut [f64]; F],
+) {
+    for f in fields {
+        assert_eq!(f.len(), nodes, "M2P field has wrong size");
+    }
+    for o in outs {
+        assert_eq!(o.len(), particles, "M2P output has wrong size");
+    }
+}
+
 /// 2D M2P of `F` fields sharing the same stencil (16 nodes per particle per
 /// field): `outs[f][p] = sum_ij fields[f][i + nx j] W_ij(x_p)`.
 /// Parallel over particle blocks; nothing is allocated.
@@ -1154,12 +1169,7 @@ pub fn m2p_2d<const F: usize>(
     outs: [&mut [f64]; F],
 ) {
     assert_eq!(x.len(), y.len());
-    for f in &fields {
-        assert_eq!(f.len(), grid.len(), "M2P field has wrong size");
-    }
-    for o in &outs {
-        assert_eq!(o.len(), x.len(), "M2P output has wrong size");
-    }
+    check_m2p_sizes(grid.len(), &fields, x.len(), &outs);
     let ax = Axis::new(grid.x0, grid.h, grid.nx, bc);
     let ay = Axis::new(grid.y0, grid.h, grid.ny, bc);
     let isa = detected_isa();
@@ -1195,12 +1205,7 @@ pub fn m2p_2d_at_nodes<const F: usize>(
     outs: [&mut [f64]; F],
 ) {
     assert_eq!(x.len(), y.len());
-    for f in &fields {
-        assert_eq!(f.len(), grid.len(), "M2P field has wrong size");
-    }
-    for o in &outs {
-        assert_eq!(o.len(), x.len(), "M2P output has wrong size");
-    }
+    check_m2p_sizes(grid.len(), &fields, x.len(), &outs);
     let ax = Axis::new(grid.x0, grid.h, grid.nx, bc);
     let ay = Axis::new(grid.y0, grid.h, grid.ny, bc);
     let (nx, ny) = (grid.nx as i64, grid.ny as i64);

@@ -1,6 +1,7 @@
 //! What every method shares: time integrators, interpolation kernels,
 //! grids, particle-mesh transfers, remeshing, FFT Poisson solvers, finite
-//! differences, direct and fast Biot-Savart summation, SPH kernels and cell-list
+//! differences, direct and fast Biot-Savart summation, run-time vector
+//! instruction-set dispatch, SPH kernels and cell-list
 //! neighbour search, level-set reinitialisation, regularised delta functions
 //! and interface geometry, and a seeded PRNG.
 //!
@@ -13,6 +14,7 @@ pub mod geometry;
 pub mod grid;
 pub mod integrators;
 pub mod interpolation;
+pub mod isa;
 pub mod m4;
 pub mod neighbours;
 pub mod parallel;
