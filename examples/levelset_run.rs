@@ -2,7 +2,9 @@
 //! the final diagnostics and the wall time (release runs of the issue's
 //! validation cases: single vortex at h = 1/256, Enright at 100^3).
 //!
-//! Usage: `cargo run --release --example levelset_run -- SOLVER PRESET END "EXTRA TOML"`
+//! Usage: `cargo run --release --example levelset_run -- SOLVER PRESET END "EXTRA TOML"`;
+//! `WINDOW=I,J,R` prints phi / h on the nodes within R of node (I, J) at the end,
+//! `DUMP=S` the sign of phi on every S-th node.
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
@@ -52,6 +54,16 @@ fn main() {
     }
     if let Some((_, d)) = frames.last() {
         println!("final {:?}", d.0);
+    }
+    if let Ok(w) = std::env::var("WINDOW") {
+        let w: Vec<usize> = w.split(',').map(|v| v.parse().unwrap()).collect();
+        let g = solver.phi_grid();
+        for j in (w[1] - w[2]..=w[1] + w[2]).rev() {
+            let row: Vec<String> = (w[0] - w[2]..=w[0] + w[2])
+                .map(|i| format!("{:6.2}", g.values[i + g.nx * j] / g.spacing))
+                .collect();
+            println!("{j:4} {}", row.join(" "));
+        }
     }
     if let Ok(step) = std::env::var("DUMP") {
         let step: usize = step.parse().unwrap();

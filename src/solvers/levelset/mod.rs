@@ -12,7 +12,10 @@
 //!    CFL `dt |grad u| <= lcfl`, not by the grid CFL, which is reported);
 //! 3. remeshing: M4' P2M of `phi` and of `1` (the support) onto the grid;
 //!    nodes with full support (`|support - 1| <= 0.1`) get `phi = sum
-//!    phi_p W / support`, the others are marked far (their sign kept);
+//!    phi_p W / support`, the others are marked far (their sign kept); the
+//!    interface nodes whose stencil reaches across a medial axis (thin
+//!    filaments) are refitted from their own sheet's particles
+//!    ([`sheet_fit`], `method.sheet_fit`, on by default in 2D);
 //! 4. reinitialisation (every `reinit_every` steps) to a signed distance on
 //!    the band, which refills the band nodes the remeshing left unsupported;
 //! 5. new particles at the nodes with `|phi| < band h`.
@@ -37,6 +40,9 @@ use crate::core::integrators::{Integrator, LowStorageRk};
 use crate::core::interpolation::{m2p_2d, Boundary, P2m};
 use crate::core::reinitialize::{InterfaceInit, ReinitMethod, Reinitializer};
 use crate::scene::{Bound, Errors, Scene, SceneError, TableReader};
+use sheet_fit::{Particles, SheetFit};
+
+mod sheet_fit;
 
 /// Presets of `levelset2d`.
 pub const PRESETS_2D: &[&str] = &[
@@ -172,6 +178,9 @@ pub struct LevelSetConfig {
     lcfl: f64,
     curvature_cfl: f64,
     integrator: Integrator,
+    /// One-sided refit of the interface nodes whose stencil crosses a
+    /// medial axis ([`sheet_fit`]).
+    sheet_fit: bool,
     fields: Vec<String>,
 }
 
@@ -351,6 +360,9 @@ impl LevelSetConfig {
             DEFAULT_CURVATURE_CFL,
             Bound::Within(1e-4, 10.0),
         );
+        // Off by default in 3D: on the Enright sphere at h = 1/64 the refit
+        // loses more volume than plain M4' (see `sheet_fit`).
+        let sheet_fit = m.bool("sheet_fit", dim == 2);
         m.finish();
         let fields = select_fields(
             scene.output.fields.as_ref(),
@@ -381,6 +393,7 @@ impl LevelSetConfig {
                 lcfl: scene.time.lcfl.unwrap_or(DEFAULT_LCFL),
                 curvature_cfl,
                 integrator: scene.time.integrator,
+                sheet_fit,
                 fields,
             }
         });
@@ -498,6 +511,12 @@ pub struct LevelSet {
     phi_p: Vec<f64>,
     /// Node each particle was emitted at.
     node_p: Vec<usize>,
+    /// Gradient of the grid `phi` at emission (`z` empty in 2D), for the
+    /// sheet test of [`sheet_fit`].
+    grad_p: [Vec<f64>; 3],
+    sheet: SheetFit,
+    /// Interface nodes refitted by the last remeshing.
+    refitted: usize,
     /// Grid `phi`.
     phi: Vec<f64>,
     /// Scratch: deposited phi and support.
@@ -563,6 +582,9 @@ impl LevelSet {
             pos: [Vec::new(), Vec::new(), Vec::new()],
             phi_p: Vec::new(),
             node_p: Vec::new(),
+            grad_p: [Vec::new(), Vec::new(), Vec::new()],
+            sheet: SheetFit::new(),
+            refitted: 0,
             phi,
             dep: vec![0.0; len],
             support: vec![0.0; len],
@@ -656,9 +678,15 @@ impl LevelSet {
         for v in self.pos.iter_mut() {
             v.clear();
         }
+        for v in self.grad_p.iter_mut() {
+            v.clear();
+        }
         self.phi_p.clear();
         self.node_p.clear();
         let three = self.config.dim == 3;
+        let n = self.n;
+        let strides = [1, n[0], n[0] * n[1]];
+        let inv2h = 0.5 / self.config.h;
         for (i, &p) in phi.iter().enumerate() {
             if p.abs() < w {
                 let x = self.config.node(self.n, i);
@@ -669,6 +697,18 @@ impl LevelSet {
                 }
                 self.phi_p.push(p);
                 self.node_p.push(i);
+                // Central differences, one-sided on the domain's faces.
+                for a in 0..self.config.dim {
+                    let c = (i / strides[a]) % n[a];
+                    let up = if c + 1 < n[a] { phi[i + strides[a]] } else { p };
+                    let down = if c > 0 { phi[i - strides[a]] } else { p };
+                    let scale = if c > 0 && c + 1 < n[a] {
+                        inv2h
+                    } else {
+                        2.0 * inv2h
+                    };
+                    self.grad_p[a].push((up - down) * scale);
+                }
             }
         }
     }
@@ -744,6 +784,22 @@ impl LevelSet {
                 *p = if sign < 0.0 { -far } else { far };
             }
         });
+        self.refitted = if self.config.sheet_fit {
+            let particles = Particles {
+                n: self.n,
+                origin: [d[0], d[2], d[4]],
+                h,
+                dim: self.config.dim,
+                pos: [&self.pos[0], &self.pos[1], &self.pos[2]],
+                phi: &self.phi_p,
+                grad: [&self.grad_p[0], &self.grad_p[1], &self.grad_p[2]],
+            };
+            self.sheet.apply(&particles, &mut self.phi, |i| {
+                (support[i] - 1.0).abs() <= SUPPORT_TOL
+            })
+        } else {
+            0
+        };
         // Interface nodes (sign change to an axis neighbour) without support.
         let n = self.n;
         let strides = [1, n[0], n[0] * n[1]];
@@ -1142,6 +1198,7 @@ impl Solver for LevelSet {
                 "unsupported_interface_nodes",
                 self.unsupported_interface as u64,
             )
+            .count("refitted_nodes", self.refitted as u64)
             .text(
                 "reinit",
                 self.config.reinit.map_or("none", ReinitMethod::name),

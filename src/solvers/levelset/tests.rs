@@ -78,6 +78,70 @@ fn zalesak_disk_one_revolution_at_h_001() {
     );
 }
 
+/// A ring 2.5 h wide, off the rotation axis, turned a quarter revolution:
+/// its medial axis lies 1.25 h from both interfaces, inside the M4'
+/// stencil of every interface node. Returns the area change.
+fn thin_ring_area_change(sheet_fit: bool) -> (f64, u64) {
+    let h = 1.0 / 128.0;
+    let mut s = build(
+        "levelset2d",
+        "zalesak_disk",
+        &format!("[resolution]\nh = {h}\n[method]\nsheet_fit = {sheet_fit}\n[time]\nend = 0.25"),
+    );
+    let (r0, w) = (0.12, 2.5 * h);
+    let n = s.n;
+    for i in 0..s.phi.len() {
+        let x = s.config.node(n, i);
+        let r = (x[0] - 0.5).hypot(x[1] - 0.68);
+        s.phi[i] = (r0 - r).max(r - r0 - w);
+    }
+    s.emit();
+    s.area0 = s.area();
+    let exact = PI * ((r0 + w).powi(2) - r0 * r0);
+    assert!(
+        (s.area0 / exact - 1.0).abs() < 0.01,
+        "ring area {} vs {exact}",
+        s.area0
+    );
+    let plan = Plan {
+        frame_times: vec![0.0, 0.25],
+        dt: None,
+        fields: vec!["phi".into()],
+    };
+    let mut frames = Vec::new();
+    let r = run(
+        &mut s,
+        &plan,
+        &mut frames,
+        &AtomicBool::new(false),
+        &mut |_| {},
+    )
+    .unwrap();
+    assert_eq!(r.outcome, Outcome::Completed);
+    (s.area() / s.area0 - 1.0, s.refitted as u64)
+}
+
+/// Without the refit the ring widens (the kink on its medial axis biases
+/// M4'); with it the area holds. Measured at h = 1/128 over 16 steps:
+/// see the bounds.
+#[test]
+fn a_thin_ring_keeps_its_width_with_the_sheet_fit() {
+    let (plain, _) = thin_ring_area_change(false);
+    let (fitted, refitted) = thin_ring_area_change(true);
+    eprintln!(
+        "ring 2.5 h wide, quarter turn: area change {:.2}% plain M4', {:.2}% with the sheet fit ({refitted} nodes refitted in the last step)",
+        100.0 * plain,
+        100.0 * fitted
+    );
+    assert!(refitted > 0, "no node refitted");
+    assert!(
+        fitted.abs() < 0.2 * plain.abs(),
+        "sheet fit {:.2}% against plain M4' {:.2}%",
+        100.0 * fitted,
+        100.0 * plain
+    );
+}
+
 /// Runs the single vortex (T = 8) to t = 8 at spacing `h`; returns the
 /// area change, the shape error (in h), the steps and the last cfl.
 fn single_vortex_errors(h: f64) -> (f64, f64, u64, f64) {
@@ -100,34 +164,33 @@ fn single_vortex_errors(h: f64) -> (f64, f64, u64, f64) {
     (da, shape, steps, cfl)
 }
 
-/// The target (h = 1/128: |area change| <= 1%, shape error <= 1 h)
-/// is NOT met: measured +22.2% and 2.45 h (503 steps). The gain comes from
-/// remeshing, not from reinitialisation itself: every step the band is
-/// reinitialised to a distance, whose kink on the medial axis of a thin
-/// filament lies within the M4' stencil of the interface nodes, and M4'
-/// interpolation across that kink biases the remeshed phi, so filaments
-/// stop thinning at about 3 h (a straight strip 2.5 h wide translated back
-/// and forth gains 27% in 40 steps; one 1.5 h wide loses 46%). These bounds
-/// record the measured errors and guard against regressions beyond them.
+/// The target at h = 1/128 (|area change| <= 1%, shape error <= 1 h)
+/// is NOT met: measured -7.84% and 1.54 h (503 steps), against +22.2% and
+/// 2.44 h with plain M4' remeshing (`sheet_fit = false`), where the kink of
+/// the reinitialised distance on a filament's medial axis biased the
+/// interface nodes and filaments stopped thinning at about 3 h. With the
+/// sheet fit they thin until the grid no longer resolves them (the tail of
+/// the spiral is under a cell wide at t = T/2), and that area is lost.
+/// These bounds record the measured errors and guard against regressions.
 #[test]
 fn single_vortex_at_h_1_128_records_its_errors() {
     let (da, shape, steps, _) = single_vortex_errors(0.0078125);
     assert!(
-        da.abs() <= 0.23 && shape <= 2.6,
+        da.abs() <= 0.085 && shape <= 1.6,
         "single vortex T = 8, h = 1/128 ({steps} steps): area change {:.3}%, shape error {shape:.4} h",
         100.0 * da
     );
 }
 
-/// h = 1/256 (measured +3.7%, 1.02 h, 503 steps) must stay better than
-/// h = 1/128 on both errors. Slow in the test profile: run with
-/// `cargo test --release -- --ignored single_vortex_at_h_1_256`.
+/// h = 1/256: the "better than both" (|area change| <= 1%, shape
+/// error <= 1 h) is met, measured -0.989% and 0.657 h (503 steps; +3.7% and
+/// 1.02 h with plain M4'), and it must stay better than h = 1/128 (about
+/// 10 s in the test profile).
 #[test]
-#[ignore]
 fn single_vortex_at_h_1_256_records_its_errors() {
     let (fine_da, fine_shape, steps, _) = single_vortex_errors(0.00390625);
     assert!(
-        fine_da.abs() <= 0.04 && fine_shape <= 1.1,
+        fine_da.abs() <= 0.01 && fine_shape <= 1.0,
         "single vortex T = 8, h = 1/256 ({steps} steps): area change {:.3}%, shape error {fine_shape:.4} h",
         100.0 * fine_da
     );
