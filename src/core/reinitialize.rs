@@ -115,6 +115,8 @@ pub struct Reinitializer {
     /// FAR / TRIAL / KNOWN per node.
     status: Vec<u8>,
     heap: BinaryHeap<Entry>,
+    /// The frozen (interface and kept) nodes, seeds of the march.
+    seeds: Vec<usize>,
 }
 
 /// Node-centred grid shape `[nx, ny, nz]` with strides.
@@ -131,16 +133,20 @@ impl Shape {
             stride: [1, n[0], n[0] * n[1]],
         }
     }
+    /// Coordinates of node `i` (two divisions).
     #[inline]
-    fn coord(&self, i: usize, a: usize) -> usize {
-        (i / self.stride[a]) % self.n[a]
+    fn coords(&self, i: usize) -> [usize; 3] {
+        let r = i / self.n[0];
+        [i % self.n[0], r % self.n[1], r / self.n[1]]
     }
-    /// The two axis neighbours of node `i` along `a` (None at the border).
+    /// [`Shape::neighbours`] of node `i` at coordinates `c` (no division).
     #[inline]
-    fn neighbours(&self, i: usize, a: usize) -> [Option<usize>; 2] {
-        let c = self.coord(i, a);
+    fn neighbours_at(&self, i: usize, c: [usize; 3], a: usize) -> [Option<usize>; 2] {
         let s = self.stride[a];
-        [(c > 0).then(|| i - s), (c + 1 < self.n[a]).then(|| i + s)]
+        [
+            (c[a] > 0).then(|| i - s),
+            (c[a] + 1 < self.n[a]).then(|| i + s),
+        ]
     }
     fn dims(&self) -> usize {
         if self.n[2] > 1 {
@@ -239,8 +245,10 @@ impl Reinitializer {
         stats
     }
 
-    /// Stage 1: interface distances from the axis crossings, FAR elsewhere.
-    /// Parallel over nodes. Cost: `2 d` neighbour reads per node.
+    /// Stage 1: interface distances from the axis crossings, FAR elsewhere;
+    /// collects the frozen nodes in `seeds`. Parallel over grid rows. Cost:
+    /// `2 d` neighbour reads per node, the crossings only where the sign
+    /// changes.
     fn initialise(
         &mut self,
         shape: Shape,
@@ -250,67 +258,85 @@ impl Reinitializer {
         normalised: bool,
     ) -> usize {
         let dims = shape.dims();
+        let nx = shape.n[0];
         self.dist
-            .par_iter_mut()
-            .zip(self.status.par_iter_mut())
+            .par_chunks_mut(nx)
+            .zip(self.status.par_chunks_mut(nx))
             .enumerate()
-            .map(|(i, (d, s))| {
-                let p = phi[i];
-                if p == 0.0 {
-                    (*d, *s) = (0.0, KNOWN);
-                    return 1;
-                }
-                if keep.is_some_and(|tube| p.abs() < tube) {
-                    (*d, *s) = (p.abs(), KNOWN);
-                    return 1;
-                }
-                let mut inv2 = 0.0;
-                let mut g2 = 0.0;
-                for a in 0..dims {
-                    let [lo, hi] = shape.neighbours(i, a);
-                    let (l, u) = (lo.map_or(p, |j| phi[j]), hi.map_or(p, |j| phi[j]));
-                    let span = if lo.is_some() && hi.is_some() {
-                        2.0 * h
-                    } else {
-                        h
-                    };
-                    g2 += ((u - l) / span).powi(2);
-                    let mut da = f64::INFINITY;
-                    for j in shape.neighbours(i, a).into_iter().flatten() {
-                        let q = phi[j];
-                        if p * q < 0.0 || q == 0.0 {
-                            da = da.min(h * p / (p - q));
+            .for_each(|(row, (dist, status))| {
+                let c0 = [0, row % shape.n[1], row / shape.n[1]];
+                for (x, (d, s)) in dist.iter_mut().zip(status.iter_mut()).enumerate() {
+                    let i = row * nx + x;
+                    let c = [x, c0[1], c0[2]];
+                    let p = phi[i];
+                    (*d, *s) = (f64::INFINITY, FAR);
+                    if p == 0.0 {
+                        (*d, *s) = (0.0, KNOWN);
+                        continue;
+                    }
+                    if keep.is_some_and(|tube| p.abs() < tube) {
+                        (*d, *s) = (p.abs(), KNOWN);
+                        continue;
+                    }
+                    let mut inv2 = 0.0;
+                    for a in 0..dims {
+                        let mut da = f64::INFINITY;
+                        for j in shape.neighbours_at(i, c, a).into_iter().flatten() {
+                            let q = phi[j];
+                            if p * q < 0.0 || q == 0.0 {
+                                da = da.min(h * p / (p - q));
+                            }
+                        }
+                        if da.is_finite() {
+                            let da = da.max(1e-12 * h);
+                            inv2 += 1.0 / (da * da);
                         }
                     }
-                    if da.is_finite() {
-                        let da = da.max(1e-12 * h);
-                        inv2 += 1.0 / (da * da);
+                    if inv2 == 0.0 {
+                        continue;
                     }
-                }
-                if inv2 > 0.0 {
                     let dist = if keep.is_some() {
                         p.abs()
-                    } else if normalised && g2 > 0.0 {
-                        p.abs() / g2.sqrt()
+                    } else if normalised {
+                        let mut g2 = 0.0;
+                        for a in 0..dims {
+                            let [lo, hi] = shape.neighbours_at(i, c, a);
+                            let (l, u) = (lo.map_or(p, |j| phi[j]), hi.map_or(p, |j| phi[j]));
+                            let span = if lo.is_some() && hi.is_some() {
+                                2.0 * h
+                            } else {
+                                h
+                            };
+                            g2 += ((u - l) / span).powi(2);
+                        }
+                        if g2 > 0.0 {
+                            p.abs() / g2.sqrt()
+                        } else {
+                            1.0 / inv2.sqrt()
+                        }
                     } else {
                         1.0 / inv2.sqrt()
                     };
                     (*d, *s) = (dist, KNOWN);
-                    1
-                } else {
-                    (*d, *s) = (f64::INFINITY, FAR);
-                    0
                 }
-            })
-            .sum()
+            });
+        self.seeds.clear();
+        let status = &self.status;
+        self.seeds.par_extend(
+            (0..status.len())
+                .into_par_iter()
+                .filter(|&i| status[i] == KNOWN),
+        );
+        self.seeds.len()
     }
 
-    /// Smallest accepted |T| along each axis around `i`.
+    /// Smallest accepted |T| along each axis around node `i` at
+    /// coordinates `c`.
     #[inline]
-    fn upwind(&self, shape: Shape, i: usize, known_only: bool) -> [f64; 3] {
+    fn upwind_at(&self, shape: Shape, i: usize, c: [usize; 3], known_only: bool) -> [f64; 3] {
         let mut a = [f64::INFINITY; 3];
         for (ax, slot) in a.iter_mut().enumerate().take(shape.dims()) {
-            for j in shape.neighbours(i, ax).into_iter().flatten() {
+            for j in shape.neighbours_at(i, c, ax).into_iter().flatten() {
                 if !known_only || self.status[j] == KNOWN {
                     *slot = slot.min(self.dist[j]);
                 }
@@ -320,27 +346,17 @@ impl Reinitializer {
     }
 
     /// Stage 2 by fast marching. Cost: `O(n_band log n_band)`, sequential
-    /// (the heap order is inherently serial).
+    /// (the heap order is inherently serial); two divisions per accepted
+    /// node, its neighbours' coordinates follow from its own.
     fn march(&mut self, shape: Shape, h: f64, band: f64) {
         self.heap.clear();
         let dims = shape.dims();
-        let len = self.dist.len();
-        // Seed the trial set with the FAR neighbours of the interface.
-        for i in 0..len {
-            if self.status[i] != KNOWN {
-                continue;
-            }
-            for a in 0..dims {
-                for j in shape.neighbours(i, a).into_iter().flatten() {
-                    if self.status[j] == FAR {
-                        self.status[j] = TRIAL;
-                        let t = eikonal(self.upwind(shape, j, true), h);
-                        self.dist[j] = t;
-                        self.heap.push(Entry { t, i: j });
-                    }
-                }
-            }
+        let seeds = std::mem::take(&mut self.seeds);
+        for &i in &seeds {
+            let c = shape.coords(i);
+            self.push_neighbours(shape, h, i, c, dims, true);
         }
+        self.seeds = seeds;
         while let Some(Entry { t, i }) = self.heap.pop() {
             if self.status[i] == KNOWN || t > self.dist[i] {
                 continue; // stale entry
@@ -349,17 +365,44 @@ impl Reinitializer {
             if t > band {
                 break;
             }
-            for a in 0..dims {
-                for j in shape.neighbours(i, a).into_iter().flatten() {
-                    if self.status[j] == KNOWN {
-                        continue;
-                    }
-                    let tj = eikonal(self.upwind(shape, j, true), h);
-                    if tj < self.dist[j] {
-                        self.dist[j] = tj;
-                        self.status[j] = TRIAL;
-                        self.heap.push(Entry { t: tj, i: j });
-                    }
+            let c = shape.coords(i);
+            self.push_neighbours(shape, h, i, c, dims, false);
+        }
+    }
+
+    /// Updates the unaccepted axis neighbours of node `i` (coordinates `c`)
+    /// from the accepted nodes and pushes those that improve (`seeding`:
+    /// the FAR ones only, as the trial set's first members).
+    #[inline]
+    fn push_neighbours(
+        &mut self,
+        shape: Shape,
+        h: f64,
+        i: usize,
+        c: [usize; 3],
+        dims: usize,
+        seeding: bool,
+    ) {
+        for a in 0..dims {
+            let s = shape.stride[a];
+            for (j, ok, delta) in [
+                (i.wrapping_sub(s), c[a] > 0, usize::MAX),
+                (i + s, c[a] + 1 < shape.n[a], 1),
+            ] {
+                if !ok {
+                    continue;
+                }
+                let st = self.status[j];
+                if st == KNOWN || (seeding && st != FAR) {
+                    continue;
+                }
+                let mut cj = c;
+                cj[a] = c[a].wrapping_add(delta);
+                let tj = eikonal(self.upwind_at(shape, j, cj, true), h);
+                if tj < self.dist[j] {
+                    self.dist[j] = tj;
+                    self.status[j] = TRIAL;
+                    self.heap.push(Entry { t: tj, i: j });
                 }
             }
         }
@@ -385,11 +428,12 @@ impl Reinitializer {
                         let j = if fy { ny - 1 - jj } else { jj };
                         let row = nx * (j + ny * k);
                         for ii in 0..nx {
-                            let i = row + if fx { nx - 1 - ii } else { ii };
+                            let x = if fx { nx - 1 - ii } else { ii };
+                            let i = row + x;
                             if self.status[i] == KNOWN {
                                 continue;
                             }
-                            let a = self.upwind(shape, i, false);
+                            let a = self.upwind_at(shape, i, [x, j, k], false);
                             if a[0].min(a[1]).min(a[2]) >= band {
                                 continue;
                             }
