@@ -197,29 +197,40 @@ pub fn accuracy(quick: bool) -> Vec<Sweep> {
     } else {
         &[1.0 / 128.0, 1.0 / 256.0]
     };
-    for (case, preset, hs, end) in [
-        ("zalesak_disk", "zalesak_disk", zalesak, 1.0),
-        ("single_vortex_interface", "single_vortex", vortex, 8.0),
+    // The single vortex also without the sheet fit (plain M4' remeshing),
+    // whose filaments stop thinning at about 3 h.
+    let variants: [(&str, &str); 2] = [("fast_marching", ""), ("plain_m4", "sheet_fit = false\n")];
+    for (case, preset, hs, end, variants) in [
+        ("zalesak_disk", "zalesak_disk", zalesak, 1.0, &variants[..1]),
+        (
+            "single_vortex_interface",
+            "single_vortex",
+            vortex,
+            8.0,
+            &variants[..],
+        ),
     ] {
-        out.push(Sweep {
-            case,
-            solver: "levelset2d",
-            method: "fast_marching".to_string(),
-            error_key: "shape_error",
-            measure: None,
-            variable: "h",
-            expected_order: None,
-            runs: hs
-                .iter()
-                .map(|&h| {
-                    let scene = format!(
-                        "name = \"bench {case}\"\nsolver = \"levelset2d\"\npreset = \"{preset}\"\n\
-                         [resolution]\nh = {h}\n[time]\nend = {end}\n"
-                    );
-                    (h, format!("T={end}"), scene)
-                })
-                .collect(),
-        });
+        for &(method, extra) in variants {
+            out.push(Sweep {
+                case,
+                solver: "levelset2d",
+                method: method.to_string(),
+                error_key: "shape_error",
+                measure: None,
+                variable: "h",
+                expected_order: None,
+                runs: hs
+                    .iter()
+                    .map(|&h| {
+                        let scene = format!(
+                            "name = \"bench {case}\"\nsolver = \"levelset2d\"\npreset = \"{preset}\"\n\
+                             [resolution]\nh = {h}\n[method]\n{extra}[time]\nend = {end}\n"
+                        );
+                        (h, format!("T={end}"), scene)
+                    })
+                    .collect(),
+            });
+        }
     }
     // levelset2d: arc length of the notes' ellipse (a = 1.5, b = 0.75, off
     // the grid's axes) through each regularised delta.
