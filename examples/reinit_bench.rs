@@ -6,6 +6,7 @@
 //! square/cube (node-centred, `n` nodes a side); the band is `BAND` cells.
 //! Writes each result as raw little-endian f64 to `$OUT_DIR/ls_<case>_<method>.bin`
 //! (default /tmp) so that the script can compare it with scikit-fmm's.
+//! `ONLY=METHOD` or `ONLY=CASE` (e.g. `fast_marching`, `128cube`) runs one.
 use std::io::Write;
 use std::time::Instant;
 
@@ -41,6 +42,9 @@ fn main() {
         let h = 1.0 / (n - 1) as f64;
         let dims = [n, n, if three { n } else { 1 }];
         for method in [ReinitMethod::FastMarching, ReinitMethod::FastSweeping] {
+            if std::env::var("ONLY").is_ok_and(|o| o != method.name() && o != name) {
+                continue;
+            }
             let phi0 = input(n, three);
             let mut phi = phi0.clone();
             // Warm-up (grows the scratch), then the best of 5.

@@ -20,7 +20,7 @@
 //! x-fastest indexing (`i + nx (j + ny k)`, as in [`crate::core::grid`]); a
 //! 2D grid is a 3D one with `nz = 1`. The scratch (status, heap) lives in
 //! [`Reinitializer`] and is reused: nothing is allocated once it has grown.
-use std::cmp::Ordering;
+use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
 use rayon::prelude::*;
@@ -83,28 +83,14 @@ const FAR: u8 = 0;
 const TRIAL: u8 = 1;
 const KNOWN: u8 = 2;
 
-#[derive(Debug, Clone, Copy)]
-struct Entry {
-    t: f64,
-    i: usize,
-}
+/// A heap entry: the bits of a distance `t >= 0` (which order as the
+/// numbers do) and the node; `Reverse` makes the max-heap pop the smallest.
+type Entry = Reverse<(u64, u32)>;
 
-impl PartialEq for Entry {
-    fn eq(&self, o: &Self) -> bool {
-        self.cmp(o) == Ordering::Equal
-    }
-}
-impl Eq for Entry {}
-impl PartialOrd for Entry {
-    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
-        Some(self.cmp(o))
-    }
-}
-impl Ord for Entry {
-    // Reversed: BinaryHeap is a max-heap, we pop the smallest distance.
-    fn cmp(&self, o: &Self) -> Ordering {
-        o.t.total_cmp(&self.t).then(o.i.cmp(&self.i))
-    }
+#[inline]
+fn entry(t: f64, i: usize) -> Entry {
+    debug_assert!(t >= 0.0);
+    Reverse((t.to_bits(), i as u32))
 }
 
 /// Reusable scratch for [`Reinitializer::run`].
@@ -213,6 +199,10 @@ impl Reinitializer {
         let shape = Shape::new(n);
         let len = n[0] * n[1] * n[2];
         assert_eq!(phi.len(), len, "phi has the wrong size for the grid");
+        assert!(
+            len <= u32::MAX as usize,
+            "grid of {len} nodes: at most 2^32 - 1"
+        );
         self.dist.resize(len, 0.0);
         self.status.resize(len, FAR);
         let keep = match init {
@@ -357,7 +347,8 @@ impl Reinitializer {
             self.push_neighbours(shape, h, i, c, dims, true);
         }
         self.seeds = seeds;
-        while let Some(Entry { t, i }) = self.heap.pop() {
+        while let Some(Reverse((bits, i))) = self.heap.pop() {
+            let (t, i) = (f64::from_bits(bits), i as usize);
             if self.status[i] == KNOWN || t > self.dist[i] {
                 continue; // stale entry
             }
@@ -402,7 +393,7 @@ impl Reinitializer {
                 if tj < self.dist[j] {
                     self.dist[j] = tj;
                     self.status[j] = TRIAL;
-                    self.heap.push(Entry { t: tj, i: j });
+                    self.heap.push(entry(tj, j));
                 }
             }
         }
