@@ -34,8 +34,13 @@ pub struct SheetFit {
 /// times that under the compression one step can bring.
 const MAX_NEAR: usize = 384;
 /// Two particles lie on different sheets when their gradients make an
-/// angle above 120 degrees (cosine below this).
-const OTHER_SHEET: f64 = -0.5;
+/// angle above 134 degrees (cosine below this). Chosen by the single
+/// vortex's shape error: at T = 8 and h = 1/128 and 1/256, -0.5 gives
+/// 1.54 h and 0.66 h, -0.7 1.50 h and 0.64 h, -0.8 1.51 h and 0.62 h, -0.9
+/// 1.58 h and 0.66 h; the area change goes from a loss to a gain as the
+/// cosine falls (-7.8%, -6.7%, -6.7%, -2.7% at 1/128). Zalesak's disk
+/// (h = 0.01) changes its area by -0.2997% at -0.7 and -0.301% at -0.8.
+const OTHER_SHEET: f64 = -0.7;
 /// Gradients shorter than this have no direction (medial axis).
 const MIN_GRAD: f64 = 0.2;
 /// Largest change of a node's value by the refit, in cells.
@@ -246,7 +251,7 @@ impl SheetFit {
                 }
                 // The node's sheet is that of the particle nearest to it. A
                 // particle is on the other sheet when its emission gradient
-                // makes an angle above 120 degrees with that one's; one too
+                // makes an angle above 134 degrees with that one's; one too
                 // short to have a direction (on a medial axis, where its
                 // value is right for both sheets) is on neither.
                 let r2 = |q: &[f64; 3]| q[0] * q[0] + q[1] * q[1] + q[2] * q[2];
@@ -260,14 +265,15 @@ impl SheetFit {
                 if g2 < MIN_GRAD * MIN_GRAD {
                     return None;
                 }
-                let other = |k: usize| -> bool {
+                let cosine = |k: usize| -> Option<f64> {
                     let (mut d, mut gk) = (0.0, 0.0);
                     for (ax, &ga) in g.iter().enumerate().take(p.dim) {
                         d += p.grad[ax][k] * ga;
                         gk += p.grad[ax][k] * p.grad[ax][k];
                     }
-                    gk >= MIN_GRAD * MIN_GRAD && d < OTHER_SHEET * (gk * g2).sqrt()
+                    (gk >= MIN_GRAD * MIN_GRAD).then(|| d / (gk * g2).sqrt())
                 };
+                let other = |k: usize| cosine(k).is_some_and(|c| c < OTHER_SHEET);
                 let crosses = ids.iter().any(|&k| other(k as usize));
                 if !crosses {
                     return None;

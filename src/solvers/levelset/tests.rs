@@ -165,7 +165,7 @@ fn single_vortex_errors(h: f64) -> (f64, f64, u64, f64) {
 }
 
 /// The target at h = 1/128 (|area change| <= 1%, shape error <= 1 h)
-/// is NOT met: measured -7.84% and 1.54 h (503 steps), against +22.2% and
+/// is NOT met: measured -6.72% and 1.50 h (503 steps), against +22.2% and
 /// 2.44 h with plain M4' remeshing (`sheet_fit = false`), where the kink of
 /// the reinitialised distance on a filament's medial axis biased the
 /// interface nodes and filaments stopped thinning at about 3 h. With the
@@ -176,14 +176,14 @@ fn single_vortex_errors(h: f64) -> (f64, f64, u64, f64) {
 fn single_vortex_at_h_1_128_records_its_errors() {
     let (da, shape, steps, _) = single_vortex_errors(0.0078125);
     assert!(
-        da.abs() <= 0.085 && shape <= 1.6,
+        da.abs() <= 0.075 && shape <= 1.6,
         "single vortex T = 8, h = 1/128 ({steps} steps): area change {:.3}%, shape error {shape:.4} h",
         100.0 * da
     );
 }
 
 /// h = 1/256: the "better than both" (|area change| <= 1%, shape
-/// error <= 1 h) is met, measured -0.989% and 0.657 h (503 steps; +3.7% and
+/// error <= 1 h) is met, measured -0.82% and 0.64 h (503 steps; +3.7% and
 /// 1.02 h with plain M4'), and it must stay better than h = 1/128 (about
 /// 10 s in the test profile).
 #[test]
