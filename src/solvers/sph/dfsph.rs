@@ -606,7 +606,7 @@ pub fn non_pressure<const D: usize>(
                     vdx += (vi[k] - vj) * d[k];
                     vij[k] = vi[k] - if wall { vw[k][j] } else { vj };
                 }
-                let visc = ph.m * ph.nu * (ri + rj) / (ri * rj) * f * r2 / (r2 + eps);
+                let visc = ph.m * ph.nu * (ri + rj) / (ri * rj) * f;
                 let mut av = 0.0;
                 if ph.alpha > 0.0 && vdx < 0.0 {
                     let mu = h * vdx / (r2 + eps);

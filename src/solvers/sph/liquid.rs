@@ -8,6 +8,11 @@
 //! Runge-Kutta stages of `(x, v, rho)`, each one extrapolating the wall
 //! pressures and evaluating the rates; then particle shifting.
 //!
+//! Initial state (`wcsph`): a column at rest starts in hydrostatic
+//! equilibrium, its densities from the inverted Tait equation of the
+//! weight above each particle and its layers (and the walls' beside it)
+//! compressed to match (`compressed_height`).
+//!
 //! A `dfsph` step: predict the velocities with the non-pressure forces, the
 //! constant-density solve, the position update, the sort and neighbour
 //! lists, densities and factors, the divergence-free solve, and the
@@ -18,7 +23,7 @@ use rayon::prelude::*;
 use super::adami2012_walls::{extrapolate, no_slip_velocity, WallInputs};
 use super::dfsph::{self, Buffers, Geometry, Settings, SolveReport};
 use super::presets::{Layout, Preset, PRESETS};
-use super::wcsph::{rates, shifting, Physics, State};
+use super::wcsph::{hydrostatic_density, rates, shifting, Physics, State};
 use super::{check_time_section, percentile_abs};
 use crate::core::integrators::Integrator;
 use crate::core::neighbours::{CellList, NeighbourList};
@@ -60,6 +65,25 @@ const GAMMA: f64 = 7.0;
 /// density change rate `(Drho/Dt) / rho0` the divergence-free solve
 /// iterates down to, in 1/s.
 pub const DIVERGENCE_TOLERANCE: f64 = 0.1;
+
+/// Default `method.h_ratio` (smoothing length over spacing): 1.5 in 2D,
+/// 1.3 in 3D. On the initial lattice the kernel-gradient sum
+/// `-sum_j V_j y_ij^2 F_ij`, which the pressure gradient, the divergence
+/// and the viscous term rest on and which is 1 in the continuum, is for
+/// Wendland C2 0.974 at h/dx = 1.3 in 2D and 0.997 at 1.5 (3D: 0.979 at
+/// 1.3, 1.0006 at 1.5): at 1.3 a hydrostatic column needs a pressure
+/// gradient 2.6 % steeper than rho0 g, and a tank at rest developed a
+/// growing circulation (2e-2 sqrt(g H) by t = 1.5) that 1.5 does not. 3D
+/// keeps 1.3 for the cost of its neighbour sums (81 lattice neighbours
+/// instead of 93, and a search volume 1.5x smaller); its validation is
+/// the 2D one.
+pub fn default_h_ratio(dim: usize) -> f64 {
+    if dim <= 2 {
+        1.5
+    } else {
+        1.3
+    }
+}
 
 /// A validated liquid scene.
 #[derive(Debug, Clone)]
@@ -128,7 +152,7 @@ impl<const D: usize> LiquidConfig<D> {
             "hydrostatic_tank" => Some(Preset::HydrostaticTank {
                 depth: p.f64("depth", 1.0, Bound::Within(1e-3, 1e3)),
                 width: p.f64("width", 1.0, Bound::Within(1e-3, 1e3)),
-                ramp: p.f64("ramp_time", 1.0, Bound::NonNegative),
+                ramp: p.f64("ramp_time", 0.0, Bound::NonNegative),
             }),
             "taylor_green" if D == 2 => Some(Preset::TaylorGreen {
                 re: p.f64("re", 100.0, Bound::Within(1.0, 1e5)),
@@ -181,7 +205,7 @@ impl<const D: usize> LiquidConfig<D> {
         }
         let kname = m.choice("kernel", "wendland_c2", KernelKind::NAMES);
         let kernel = KernelKind::from_name(&kname).unwrap_or(KernelKind::WendlandC2);
-        let h_ratio = m.f64("h_ratio", 1.3, Bound::Within(1.0, 2.5));
+        let h_ratio = m.f64("h_ratio", default_h_ratio(D), Bound::Within(1.0, 2.5));
         let v_max = preset.as_ref().map_or(1.0, |p| p.v_max(g));
         let c0 = m.f64("c0", 10.0 * v_max, Bound::Positive);
         if !dfsph && c0 < 10.0 * v_max * (1.0 - 1e-9) {
@@ -196,10 +220,16 @@ impl<const D: usize> LiquidConfig<D> {
             Bound::Within(1e-3, 1.0),
         );
         let alpha_default = if free_surface { 0.02 } else { 0.0 };
-        // Lind et al.'s A = 2 is too weak for the Taylor-Green vortex
-        // (peak speed 0.22 of exact at t = 2; A = 50 gives 0.84).
+        // Taylor-Green (50x50, t = 2, peak speed over exact): Lind et al.'s
+        // A = 2 shifts too little where the local speed is small, at the
+        // stagnation points, and the lattice clumps there (0.74 already at
+        // t = 0.3). With the fields corrected for the shift, a larger A
+        // costs no dissipation, but the correction is first order, and
+        // the second-order remainder -(dr . grad)^2 v / 2 = +k^2 |dr|^2 v / 2
+        // amplifies the mode: A = 10 gives 0.971 (too little shifting,
+        // some clumping), A = 20 1.006, A = 50 1.098 (dr ~ 0.07 dx per step).
         let tg = matches!(preset, Some(Preset::TaylorGreen { .. }));
-        let shift_default = if tg { 50.0 } else { 2.0 };
+        let shift_default = if tg { 20.0 } else { 2.0 };
         let alpha = m.f64("alpha", alpha_default, Bound::Within(0.0, 1.0));
         let delta = if dfsph {
             0.0
@@ -343,6 +373,23 @@ impl<const D: usize> Configured for LiquidConfig<D> {
     }
 }
 
+/// Height of a fluid particle of a hydrostatic column of depth `surface`
+/// (uncompressed lattice height `y`) once the column is compressed by its
+/// weight under the Tait equation, the bottom held at 0: the mass above
+/// the particle gives it `p = rho0 g (surface - y)`, its density
+/// `rho(p)` follows, and its layer is `rho0 / rho` of the lattice spacing
+/// thick, so that every particle's volume `m / rho` is the volume it
+/// occupies (a uniform lattice with the hydrostatic densities would not
+/// be: its particles would carry 0.5 % too little volume at the bottom
+/// of a tank at c0 = 10 sqrt(2 g H), and the column would start 1-2 % of
+/// g out of balance). `k = rho0 g / B`:
+/// `Y = 7 / (6 k) ((1 + k surface)^(6/7) - (1 + k (surface - y))^(6/7))`.
+fn compressed_height(y: f64, surface: f64, k: f64) -> f64 {
+    let e = (GAMMA - 1.0) / GAMMA;
+    let f = |d: f64| (1.0 + k * d.max(0.0)).powf(e);
+    GAMMA / ((GAMMA - 1.0) * k) * (f(surface) - f(surface - y))
+}
+
 /// The liquid state, structures of arrays (fluid and wall particles share
 /// the arrays; `kind` is 1 for walls).
 pub struct Liquid<const D: usize> {
@@ -365,6 +412,8 @@ pub struct Liquid<const D: usize> {
     vw: [Vec<f64>; D],
     p_all: Vec<f64>,
     rho_all: Vec<f64>,
+    /// Hydrostatic densities of the density diffusion (empty when unused).
+    rho_h: Vec<f64>,
     acc: Vec<[f64; D]>,
     drho: Vec<f64>,
     qpos: [Vec<f64>; D],
@@ -425,8 +474,16 @@ impl<const D: usize> Liquid<D> {
                     [0.0; D]
                 };
                 let mut p = config.preset.pressure(x, config.rho0);
+                let mut x = *x;
                 if let Some(surface) = config.preset.surface() {
                     p += config.rho0 * config.g * (surface - x[1]).max(0.0);
+                    if !dfsph {
+                        // Walls too: their extrapolated densities follow the
+                        // fluid's, and their volumes m / rho_w must as well.
+                        let y = x[1].min(surface);
+                        x[1] = compressed_height(y, surface, config.rho0 * config.g / b)
+                            + (x[1] - surface).max(0.0);
+                    }
                 }
                 for a in 0..D {
                     pos[a].push(x[a]);
@@ -487,6 +544,7 @@ impl<const D: usize> Liquid<D> {
             vw: std::array::from_fn(|_| zeros()),
             p_all: zeros(),
             rho_all: zeros(),
+            rho_h: Vec::new(),
             acc: vec![[0.0; D]; n],
             drho: zeros(),
             qpos: std::array::from_fn(|_| zeros()),
@@ -736,6 +794,17 @@ impl<const D: usize> Liquid<D> {
             &mut self.vw,
             |p| rho0 * (p / b + 1.0).max(1e-6).powf(1.0 / GAMMA),
         );
+        let ph = self.physics();
+        if ph.hydrostatic {
+            let h_ref = self.config.preset.rest_surface().unwrap_or(0.0);
+            let gy = -g[1];
+            self.rho_h.resize(self.rho.len(), 0.0);
+            let y = &self.pos[1];
+            self.rho_h
+                .par_iter_mut()
+                .enumerate()
+                .for_each(|(i, r)| *r = hydrostatic_density(rho0, b, gy, h_ref, y[i]));
+        }
         let t1 = std::time::Instant::now();
         self.timings[1] += t1.duration_since(t0).as_secs_f64();
         let st = State {
@@ -744,12 +813,13 @@ impl<const D: usize> Liquid<D> {
             vw: &self.vw,
             rho: &self.rho_all,
             p: &self.p_all,
+            rho_h: &self.rho_h,
             kind: &self.kind,
             nl: &self.nl,
             cells: &self.cells,
             kernel: self.kernel,
         };
-        self.a_max = rates(&st, &self.physics(), &mut self.acc, &mut self.drho);
+        self.a_max = rates(&st, &ph, &mut self.acc, &mut self.drho);
         self.timings[2] += t1.elapsed().as_secs_f64();
     }
 
@@ -781,6 +851,7 @@ impl<const D: usize> Liquid<D> {
             alpha: self.config.alpha,
             delta: self.config.delta,
             g: self.config.gravity(self.t),
+            hydrostatic: self.config.preset.rest_surface().is_some(),
         }
     }
 
@@ -931,17 +1002,31 @@ impl<const D: usize> Solver for Liquid<D> {
         self.t += dt;
         self.last_dt = dt;
         if self.config.shifting > 0.0 {
+            // The end-of-step densities of the fluid (walls keep their
+            // extrapolated ones) for the density gradient.
+            let kind = &self.kind;
+            self.rho_all
+                .par_iter_mut()
+                .zip(self.rho.par_iter())
+                .enumerate()
+                .for_each(|(i, (ra, r))| {
+                    if kind[i] == 0 {
+                        *ra = *r;
+                    }
+                });
             let st = State {
                 pos: &self.pos,
                 vel: &self.vel,
                 vw: &self.vw,
                 rho: &self.rho_all,
                 p: &self.p_all,
+                rho_h: &self.rho_h,
                 kind: &self.kind,
                 nl: &self.nl,
                 cells: &self.cells,
                 kernel: self.kernel,
             };
+            // acc and drho are free until the next step's first evaluation.
             shifting(
                 &st,
                 &self.physics(),
@@ -949,14 +1034,25 @@ impl<const D: usize> Solver for Liquid<D> {
                 dt,
                 self.config.dx,
                 &mut self.shift,
+                &mut self.acc,
+                &mut self.drho,
             );
             for ax in 0..D {
-                let sh = &self.shift;
+                let (sh, dv) = (&self.shift, &self.acc);
                 self.pos[ax]
                     .par_iter_mut()
+                    .zip(self.vel[ax].par_iter_mut())
                     .enumerate()
-                    .for_each(|(i, x)| *x += sh[i][ax]);
+                    .for_each(|(i, (x, v))| {
+                        *x += sh[i][ax];
+                        *v += dv[i][ax];
+                    });
             }
+            let dr = &self.drho;
+            self.rho
+                .par_iter_mut()
+                .enumerate()
+                .for_each(|(i, r)| *r += dr[i]);
         }
         let b = self.config.tait_b();
         let rho0 = self.config.rho0;
@@ -1155,15 +1251,31 @@ mod tests {
         frames
     }
 
+    /// The height of the free surface the particles represent: the depth
+    /// of the fluid's mass at rest density over the tank's cross-section,
+    /// `M / (rho0 W)`, each particle standing for the volume `m / rho0`.
+    /// For `wcsph` (`m = rho0 dx^D`) this is the depth H, with the top
+    /// particle layer half a spacing below it; for `dfsph` (`m` from the
+    /// lattice's summation density) 0.5 % less at h/dx = 1.5.
+    fn represented_surface<const D: usize>(s: &Liquid<D>) -> f64 {
+        let area: f64 = (0..D)
+            .filter(|&a| a != 1)
+            .map(|a| s.inner_hi[a] - s.inner_lo[a])
+            .product();
+        s.mass * s.n_fluid as f64 / (s.config.rho0 * area)
+    }
+
     /// Largest deviation of the layer-mean pressure (layers of one spacing)
-    /// from rho0 g (H - y), relative to rho0 g H, over the layers deeper
-    /// than 2 h below the surface; and the per-particle largest deviation.
-    fn hydrostatic_error<const D: usize>(s: &Liquid<D>, depth: f64) -> (f64, f64) {
+    /// from rho0 g (H_s - y), relative to rho0 g H_s, with H_s the surface
+    /// the particles represent ([`represented_surface`]), over the layers
+    /// deeper than 2 h below it; and the per-particle largest deviation.
+    fn hydrostatic_error<const D: usize>(s: &Liquid<D>) -> (f64, f64) {
         let rho0g = s.config.rho0 * s.config.g;
+        let depth = represented_surface(s);
         let margin = 2.0 * s.kernel.h();
         let dx = s.config.dx;
         let nb = (depth / dx).ceil() as usize + 2;
-        let mut sum = vec![(0.0, 0.0, 0usize); nb];
+        let mut sum = vec![(0.0, 0usize); nb];
         let mut worst: f64 = 0.0;
         for (y, p) in s.pressure_profile() {
             if y < depth - margin && y > 0.0 {
@@ -1171,46 +1283,73 @@ mod tests {
                 worst = worst.max(e.abs() / (rho0g * depth));
                 let b = &mut sum[((y / dx) as usize).min(nb - 1)];
                 b.0 += e;
-                b.2 += 1;
+                b.1 += 1;
             }
         }
         let layer = sum
             .iter()
-            .filter(|b| b.2 > 0)
-            .map(|b| (b.0 / b.2 as f64).abs() / (rho0g * depth))
+            .filter(|b| b.1 > 0)
+            .map(|b| (b.0 / b.1 as f64).abs() / (rho0g * depth))
             .fold(0.0, f64::max);
         (layer, worst)
     }
 
+    /// Runs a tank of depth 1 at H/dx = 20 to `end` with frames every
+    /// 0.25; returns the largest layer-mean pressure error over the
+    /// frames from t = 0.5 on, and the final state.
+    fn tank_pressure_error(method: &str, end: f64) -> (f64, Liquid<2>) {
+        let sc = scene("sph2d", "hydrostatic_tank", 0.05, end, method);
+        let mut s = Liquid::<2>::new(LiquidConfig::<2>::from_scene(&sc).unwrap());
+        let mut worst: f64 = 0.0;
+        let mut t = 0.0;
+        while t < end - 1e-9 {
+            t += 0.25;
+            run_to(&mut s, vec![0.0, t]);
+            if t >= 0.5 - 1e-9 {
+                worst = worst.max(hydrostatic_error(&s).0);
+            }
+        }
+        (worst, s)
+    }
+
     #[test]
     fn hydrostatic_tank_pressure_follows_depth() {
-        let sc = scene("sph2d", "hydrostatic_tank", 0.05, 1.5, "");
-        let mut s = Liquid::<2>::new(LiquidConfig::<2>::from_scene(&sc).unwrap());
-        run_to(&mut s, vec![0.0, 1.5]);
-        let (err, worst) = hydrostatic_error(&s, 1.0);
+        let (err, s) = tank_pressure_error("", 1.0);
+        let (_, single) = hydrostatic_error(&s);
         let v = s.max_speed() / (9.81f64).sqrt();
         eprintln!(
-            "hydrostatic tank 2D: layer-mean pressure error {err:.4} of rho0 g H (single particles {worst:.4}), max speed {v:.2e} sqrt(gH)"
+            "hydrostatic tank 2D wcsph H/dx = 20: layer-mean pressure error {err:.4} of rho0 g H (worst frame of t = 0.5-1; single particles {single:.4} at t = 1), surface {:.4}, max speed {v:.2e} sqrt(gH)",
+            represented_surface(&s)
         );
-        // Measured 0.0252 at H/dx = 20: the SPH free surface offsets the
-        // pressure by about rho0 g dx / 2 (first order in dx), so the
-        // issue's 1 % needs H/dx >= 50 (examples/tankprof). Bound: 3 %.
+        // Measured 0.0069 at H/dx = 20 (0.0252 before: at h/dx = 1.3 the
+        // lattice gradient sum of Wendland C2 is 0.974, and the column
+        // needed a 2.6 % steeper gradient; the "free-surface offset" was
+        // that). The bound: 1 %.
         assert!(
-            err < 0.03,
+            err < 0.01,
             "layer-mean pressure deviates from rho0 g (H - y) by {err:.4} of rho0 g H"
         );
     }
 
-    /// The settling target, not met yet (measured ~2e-2 sqrt(g H)
-    /// at t = 1.5-3 with the defaults): a slow spurious circulation grows.
+    /// The settling target for both methods, not met yet.
     #[test]
-    #[ignore = "spurious currents reach ~2e-2 sqrt(gH); target 1e-3 not met"]
+    #[ignore = "spurious currents; target 1e-3 sqrt(gH) not met"]
     fn hydrostatic_tank_particles_stay_at_rest() {
-        let sc = scene("sph2d", "hydrostatic_tank", 0.05, 3.0, "");
-        let mut s = Liquid::<2>::new(LiquidConfig::<2>::from_scene(&sc).unwrap());
-        run_to(&mut s, vec![0.0, 3.0]);
-        let v = s.max_speed() / (9.81f64).sqrt();
-        assert!(v < 1e-3, "max speed {v:.2e} sqrt(gH) after settling");
+        let mut speeds = Vec::new();
+        for method in ["", DFSPH_TANK] {
+            let sc = scene("sph2d", "hydrostatic_tank", 0.05, 2.0, method);
+            let mut s = Liquid::<2>::new(LiquidConfig::<2>::from_scene(&sc).unwrap());
+            let frames = run_to(&mut s, (0..=8).map(|k| k as f64 * 0.25).collect());
+            let hist: Vec<f64> = frames
+                .iter()
+                .map(|f| (f.1.get("max_speed").unwrap() / (9.81f64).sqrt() * 1e5).round() / 1e5)
+                .collect();
+            eprintln!("tank {method:?}: max speed / sqrt(gH) every 0.25: {hist:?}");
+            speeds.push(*hist.last().unwrap());
+        }
+        for v in speeds {
+            assert!(v < 1e-3, "max speed {v:.2e} sqrt(gH) after settling");
+        }
     }
 
     fn dam_history<const D: usize>(
@@ -1254,6 +1393,8 @@ mod tests {
             "dam break 2D a/16: Martin & Moyce mean deviation {:.1}%",
             100.0 * dev
         );
+        // Measured 5.9 % (7.3 % at h/dx = 1.3); dfsph: dfsph_dam_break_2d.
+        // The bound: 8 %.
         assert!(
             dev < 0.08,
             "front deviates from Martin & Moyce by {:.1}% on average",
@@ -1315,21 +1456,45 @@ mod tests {
         d.get("velocity_decay").unwrap() / d.get("velocity_decay_exact").unwrap()
     }
 
-    /// The target, not met: peak speed / exact at t = 2 measured 0.854
-    /// (frames at 0 and 2 only) with delta-SPH and shifting
-    /// (A = 50) on, 0.064 with both off, 0.22 with Lind's A = 2.
+    /// The target with the remedies on (density diffusion, and
+    /// shifting with the carried fields corrected): peak speed / exact at
+    /// t = 2 measured 1.006 (kinetic energy 0.997 of exact). It was 0.854
+    /// with h/dx = 1.3, uncorrected shifting at A = 50 and Morris's
+    /// 0.01 h^2 in the viscous term; the order of the causes, one
+    /// ingredient at a time: h/dx 1.3 -> 1.5 (0.854 -> 1.030: at 1.3 the
+    /// lattice clumps and the noise dissipates), then the Taylor correction
+    /// of the shifted fields and no regularisation of the viscous term
+    /// (1.030 -> 1.098: the correction removes the shift's velocity
+    /// diffusion, and the regularisation had weakened the viscosity by
+    /// 1.5 %), then A = 50 -> 20 (1.098 -> 1.006, see the shifting
+    /// default in [`LiquidConfig::from_scene`]). Density diffusion alone
+    /// moves it by 0.4 %.
     #[test]
-    #[ignore = "Taylor-Green decays too fast (ratio 0.85 at t = 2); target 2 % not met"]
     fn taylor_green_decay_within_2_percent() {
         let on = taylor_green_ratio("");
-        let off = taylor_green_ratio("density_diffusion = false\nshifting = false");
+        eprintln!("Taylor-Green 50x50, t = 2: peak speed / exact {on:.4} with the remedies on");
         assert!(
             (on - 1.0).abs() < 0.02,
-            "remedies on: peak speed / exact = {on:.3} (off: {off:.3})"
+            "remedies on: peak speed / exact = {on:.4}"
+        );
+    }
+
+    /// Without density diffusion and shifting the particles clump along
+    /// the stagnation streamlines and the vortex decays far too fast
+    /// (measured 0.16 with shifting off alone): the stability case.
+    #[test]
+    fn taylor_green_without_remedies_fails() {
+        let off = taylor_green_ratio("density_diffusion = false\nshifting = false");
+        eprintln!("Taylor-Green 50x50, t = 2: peak speed / exact {off:.4} with the remedies off");
+        assert!(
+            (off - 1.0).abs() > 0.2,
+            "remedies off: peak speed / exact = {off:.4}, expected the failure"
         );
     }
 
     const DFSPH: &str = "[method]\npressure = \"dfsph\"";
+    /// `dfsph` with the solve tolerances of the tank tests.
+    const DFSPH_TANK: &str = "[method]\npressure = \"dfsph\"\ndensity_tolerance = 1e-4\ndivergence_tolerance = 0.01\nmax_iterations = 1000";
 
     /// Runs `s` to `end` in frames of `every`, returning the frames' mean
     /// density-solve and divergence-solve iterations and the largest final
@@ -1351,33 +1516,29 @@ mod tests {
     #[test]
     fn dfsph_hydrostatic_tank() {
         let h = 0.05;
-        let sc = scene(
-            "sph2d",
-            "hydrostatic_tank",
-            h,
-            2.0,
-            &format!("{DFSPH}\ndensity_tolerance = 1e-4\ndivergence_tolerance = 0.01\nmax_iterations = 1000"),
-        );
+        let sc = scene("sph2d", "hydrostatic_tank", h, 2.0, DFSPH_TANK);
         let mut s = Liquid::<2>::new(LiquidConfig::<2>::from_scene(&sc).unwrap());
         let (it, div, worst) = dfsph_run(&mut s, 2.0, 0.1);
-        let (err, single) = hydrostatic_error(&s, 1.0);
+        let (err, single) = hydrostatic_error(&s);
         let v = s.max_speed() / (9.81f64).sqrt();
         eprintln!(
             "dfsph hydrostatic tank 2D H/dx = {}: layer-mean pressure error {err:.4} of rho0 g H (single particles {single:.4}), max speed {v:.2e} sqrt(gH), iterations {it:.1} + {div:.1}, worst solve error {worst:.2e}, dt limit {:?}",
             1.0 / h,
             s.dt_limit
         );
-        // Measured 0.0215 (layer mean) at t = 2 and H/dx = 20: the issue's
-        // 1 % is missed. Part is the free-surface offset rho0 g dx / 2 (2.5 %
-        // of rho0 g H here, as for wcsph); the rest is a vertical sloshing of
-        // the column that the snapshot catches. Bound: 3 %.
+        // Measured 0.0257 (layer mean, against the surface the particles
+        // represent) at t = 2 and H/dx = 20: the 1 % is missed
+        // (wcsph: 0.3 %). The two layers under the free surface, short of
+        // neighbours, have a summation density below rho0 and no pressure;
+        // they fall by about half a spacing at the start and set the column
+        // sloshing, whose dynamic pressure the snapshot catches. Bound: 3 %.
         assert!(
             err < 0.03,
             "layer-mean pressure deviates from rho0 g (H - y) by {err:.4} of rho0 g H"
         );
-        // Measured 3.35e-2 sqrt(gH): the settling target 1e-3 is missed by
-        // 30x (wcsph: ~2e-2); the column keeps sloshing, even with the
-        // density solve converged to 1e-5 (3.3e-2). Bound: 5e-2.
+        // Measured 1.11e-2 sqrt(gH) (3.35e-2 before h/dx = 1.5 and the
+        // hydrostatic start): the settling target 1e-3 is missed by 10x
+        // (wcsph: 4e-3); the column keeps sloshing. Bound: 5e-2.
         assert!(v < 5e-2, "max speed {v:.2e} sqrt(gH) after settling");
         // Every frame's last density solve reached its tolerance (1e-4).
         assert!(worst <= 1e-4, "density solve ended at {worst:.2e}");
@@ -1439,11 +1600,8 @@ mod tests {
         // where it stops at its cap of 100 iterations at 8.5e-4.
         assert!(capped.len() <= 1, "capped at frames {capped:?}");
         assert!(worst <= 5e-4, "density solve ended at {worst:.2e}");
-        // Measured 8.2 % (the front leads the experiment at every point):
-        // the 8 % is missed by 0.2 points with the default
-        // artificial viscosity alpha = 0.02 (alpha = 0.05 gives 5.6 %, no
-        // viscosity 12.2 %). Bound: 9 %.
-        assert!(dev < 0.09, "front deviates by {:.1}%", 100.0 * dev);
+        // Measured 6.7 % (8.2 % at h/dx = 1.3). The bound: 8 %.
+        assert!(dev < 0.08, "front deviates by {:.1}%", 100.0 * dev);
     }
 
     #[test]

@@ -27,8 +27,10 @@ pub enum Preset {
         depth: f64,
         /// Tank width (and depth in 3D).
         width: f64,
-        /// Gravity ramp time (Adami et al. 2012, sec. 4.1); 0 starts in
-        /// hydrostatic equilibrium with full gravity.
+        /// Gravity ramp time (`params.ramp_time`, Adami et al. 2012, sec.
+        /// 4.1); 0, the default, starts in hydrostatic equilibrium with
+        /// full gravity (densities from the inverted Tait equation of
+        /// `rho0 g (H - y)`, the column's layers compressed to match).
         ramp: f64,
     },
     /// Periodic unit box, `u = -U cos(2 pi x) sin(2 pi y)`, `v = U sin(2 pi x) cos(2 pi y)`.
@@ -121,6 +123,17 @@ impl Preset {
         match self {
             Preset::DamBreak { a, .. } => Some(2.0 * a),
             Preset::HydrostaticTank { depth, ramp, .. } if *ramp == 0.0 => Some(*depth),
+            _ => None,
+        }
+    }
+
+    /// Height of the free surface at rest, whether or not the initial
+    /// state is hydrostatic (the reference of the density diffusion's
+    /// hydrostatic part).
+    pub fn rest_surface(&self) -> Option<f64> {
+        match self {
+            Preset::DamBreak { a, .. } => Some(2.0 * a),
+            Preset::HydrostaticTank { depth, .. } => Some(*depth),
             _ => None,
         }
     }

@@ -4,22 +4,35 @@
 //! drho_i/dt = sum_j m (v_i - v_j) . grad W_ij                       (continuity)
 //!           + delta h c0 sum_j (m / rho_j) psi_ij . grad W_ij        (delta-SPH)
 //! dv_i/dt   = -sum_j m (p_i / rho_i^2 + p_j / rho_j^2) grad W_ij     (pressure)
-//!           + sum_j m nu (rho_i + rho_j) / (rho_i rho_j) F_ij r^2 / (r^2 + 0.01 h^2) v_ij   (Morris)
+//!           + sum_j m nu (rho_i + rho_j) / (rho_i rho_j) F_ij v_ij  (Morris)
 //!           - sum_j m Pi_ij grad W_ij + g                            (Monaghan AV, body force)
 //! p = B ((rho / rho0)^7 - 1),  B = rho0 c0^2 / 7                     (Tait)
 //! ```
 //!
 //! `grad W_ij = F_ij (x_i - x_j)`. The density diffusion is that of
-//! Molteni & Colagrossi (2009) with the hydrostatic part removed (Fourtakas
-//! et al. 2019), `psi_ij = 2 (rho_j - rho_i - rho0 g.(x_j - x_i) / c0^2)
-//! (x_j - x_i) / r^2`, between fluid particles only. Walls enter through the
+//! Molteni & Colagrossi (2009), `psi_ij = 2 (rho_j - rho_i) (x_j - x_i) /
+//! r^2`, between fluid particles only; under gravity with the hydrostatic
+//! density removed as in Fourtakas et al. (2019) and DualSPHysics,
+//! `rho_j - rho_i -> (rho_j - rho_i) - (rho_j^H - rho_i^H)` with `rho^H`
+//! the Tait density of `rho0 g (H_ref - y)` ([`hydrostatic_density`]).
+//! The classical term is not zero on a hydrostatic column (it diffuses the
+//! density gradient that holds the column up, and more so where walls
+//! truncate the sum), and drives a circulation; with `rho^H` removed it
+//! vanishes on the hydrostatic state exactly, not only to first order. Walls enter through the
 //! pressure and density of [`super::adami2012_walls`] and, in the viscous
 //! term, their no-slip velocity.
 //!
 //! Particle shifting (Lind et al. 2012): after each step
 //! `dr_i = -A h |v_i| dt sum_j V_j (1 + 0.2 (W_ij / W(dx))^4) grad W_ij`,
 //! limited to `0.1 dx`, skipped near the free surface (where the position
-//! divergence `-sum_j V_j F_ij r^2` is below `0.85 D`).
+//! divergence `-sum_j V_j F_ij r^2` is below `0.85 D`), and the fields the
+//! particle carries are corrected to first order in the displacement, as
+//! Lind et al. do: `v_i += (dr_i . grad) v_i`, `rho_i += dr_i . grad rho_i`,
+//! with `grad f_i = sum_j V_j (f_j - f_i) grad W_ij`. Without the
+//! correction a shifted particle keeps the velocity of the place it left:
+//! the shift then acts as a velocity diffusion and dissipates (the
+//! Taylor-Green vortex decays too fast), and it carries its density to a
+//! different depth under gravity.
 //!
 //! Cost: one sweep over the neighbour pairs per rate evaluation (about 30
 //! flops per pair), one more per step for shifting.
@@ -45,6 +58,20 @@ pub struct Physics<const D: usize> {
     pub delta: f64,
     /// Body acceleration.
     pub g: [f64; D],
+    /// Whether the density diffusion removes the hydrostatic density
+    /// `rho_h` of [`State::rho_h`] (free-surface presets under gravity).
+    pub hydrostatic: bool,
+}
+
+/// The hydrostatic density `rho0 ((p_h / B) + 1)^(1/7)` of the Tait
+/// equation at the hydrostatic pressure `p_h = rho0 g (h_ref - y)` (`g`
+/// the magnitude of the vertical acceleration, `h_ref` the height of the
+/// free surface at rest), below which the density diffusion leaves the
+/// density alone.
+pub fn hydrostatic_density(rho0: f64, tait_b: f64, g: f64, h_ref: f64, y: f64) -> f64 {
+    rho0 * (rho0 * g * (h_ref - y) / tait_b + 1.0)
+        .max(1e-6)
+        .powf(1.0 / 7.0)
 }
 
 /// What a rate evaluation reads.
@@ -59,6 +86,9 @@ pub struct State<'a, const D: usize> {
     pub rho: &'a [f64],
     /// Pressures (walls: extrapolated).
     pub p: &'a [f64],
+    /// Hydrostatic densities (read by the density diffusion when
+    /// [`Physics::hydrostatic`]; may be empty otherwise).
+    pub rho_h: &'a [f64],
     /// 1 for walls.
     pub kind: &'a [u32],
     /// Neighbours.
@@ -118,8 +148,10 @@ pub fn rates<const D: usize>(
                 }
                 d += ph.m * vdotg;
                 if !wall && ph.delta > 0.0 {
-                    let gdx: f64 = (0..D).map(|k| ph.g[k] * -dx[k]).sum();
-                    let drh = rj - ri - ph.rho0 * gdx / (ph.c0 * ph.c0);
+                    let mut drh = rj - ri;
+                    if ph.hydrostatic {
+                        drh -= s.rho_h[j] - s.rho_h[i];
+                    }
                     diff += ph.m / rj * 2.0 * drh * (-f);
                 }
                 let mut press = -ph.m * (pri + pj / (rj * rj)) * f;
@@ -128,7 +160,10 @@ pub fn rates<const D: usize>(
                     let pi_ij = -ph.alpha * ph.c0 * mu / (0.5 * (ri + rj));
                     press -= ph.m * pi_ij * f;
                 }
-                let visc = ph.m * ph.nu * (ri + rj) / (ri * rj) * f * r2 / (r2 + eps);
+                // x_ij . grad W_ij / r^2 = F_ij, finite at r = 0: no
+                // regularisation (Morris's 0.01 h^2 would weaken the term by
+                // ~1.5-4 % on the lattice at h/dx = 1.3-1.5).
+                let visc = ph.m * ph.nu * (ri + rj) / (ri * rj) * f;
                 let vwj = if wall { velw(j) } else { vj };
                 for k in 0..D {
                     a[k] += press * dx[k] + visc * (vi[k] - vwj[k]);
@@ -143,7 +178,12 @@ pub fn rates<const D: usize>(
 }
 
 /// Particle shifting displacements `dr` (zero for walls and near the free
-/// surface); `dt` is the step just taken and `dx` the particle spacing.
+/// surface) and the first-order corrections of the carried velocity `dv`
+/// and density `drho` (`(dr . grad) v`, `dr . grad rho`); `dt` is the step
+/// just taken and `dx` the particle spacing. The state's `vel` and `rho`
+/// must be the current ones (walls: `vw` for the velocity gradient, their
+/// extrapolated density).
+#[allow(clippy::too_many_arguments)]
 pub fn shifting<const D: usize>(
     s: &State<D>,
     ph: &Physics<D>,
@@ -151,47 +191,69 @@ pub fn shifting<const D: usize>(
     dt: f64,
     dx_lattice: f64,
     dr: &mut [[f64; D]],
+    dv: &mut [[f64; D]],
+    drho: &mut [f64],
 ) {
     let h = s.kernel.h();
     let w_dx = s.kernel.w(dx_lattice);
     let point = |i: usize| -> [f64; D] { std::array::from_fn(|a| s.pos[a][i]) };
     let limit = 0.1 * dx_lattice;
-    dr.par_iter_mut().enumerate().for_each(|(i, out)| {
-        *out = [0.0; D];
-        if s.kind[i] != 0 {
-            return;
-        }
-        let xi = point(i);
-        let speed = (0..D)
-            .map(|k| s.vel[k][i] * s.vel[k][i])
-            .sum::<f64>()
-            .sqrt();
-        let mut grad = [0.0; D];
-        let mut divr = 0.0;
-        for &j in s.nl.of(i) {
-            let j = j as usize;
-            let d = s.cells.delta(&xi, &point(j));
-            let r2: f64 = d.iter().map(|x| x * x).sum();
-            let (w, f) = s.kernel.w_and_grad(r2.sqrt());
-            let vj = ph.m / s.rho[j];
-            let q = w / w_dx;
-            let corr = 1.0 + 0.2 * q * q * q * q;
-            for k in 0..D {
-                grad[k] += vj * corr * f * d[k];
+    dr.par_iter_mut()
+        .zip(dv.par_iter_mut())
+        .zip(drho.par_iter_mut())
+        .enumerate()
+        .for_each(|(i, ((out, dvi), dri))| {
+            *out = [0.0; D];
+            *dvi = [0.0; D];
+            *dri = 0.0;
+            if s.kind[i] != 0 {
+                return;
             }
-            divr -= vj * f * r2;
-        }
-        if divr < 0.85 * D as f64 {
-            return;
-        }
-        let scale = coeff * h * speed * dt;
-        let mut v: [f64; D] = std::array::from_fn(|k| -scale * grad[k]);
-        let len = v.iter().map(|x| x * x).sum::<f64>().sqrt();
-        if len > limit {
-            for x in &mut v {
-                *x *= limit / len;
+            let xi = point(i);
+            let speed = (0..D)
+                .map(|k| s.vel[k][i] * s.vel[k][i])
+                .sum::<f64>()
+                .sqrt();
+            let mut grad = [0.0; D];
+            let mut grad_rho = [0.0; D];
+            let mut grad_v = [[0.0; D]; D];
+            let mut divr = 0.0;
+            for &j in s.nl.of(i) {
+                let j = j as usize;
+                let d = s.cells.delta(&xi, &point(j));
+                let r2: f64 = d.iter().map(|x| x * x).sum();
+                let (w, f) = s.kernel.w_and_grad(r2.sqrt());
+                let vj = ph.m / s.rho[j];
+                let q = w / w_dx;
+                let corr = 1.0 + 0.2 * q * q * q * q;
+                let wall = s.kind[j] != 0;
+                let drho_ij = s.rho[j] - s.rho[i];
+                for k in 0..D {
+                    grad[k] += vj * corr * f * d[k];
+                    grad_rho[k] += vj * drho_ij * f * d[k];
+                }
+                for (a, ga) in grad_v.iter_mut().enumerate() {
+                    let va = if wall { s.vw[a][j] } else { s.vel[a][j] };
+                    let dva = vj * (va - s.vel[a][i]) * f;
+                    for k in 0..D {
+                        ga[k] += dva * d[k];
+                    }
+                }
+                divr -= vj * f * r2;
             }
-        }
-        *out = v;
-    });
+            if divr < 0.85 * D as f64 {
+                return;
+            }
+            let scale = coeff * h * speed * dt;
+            let mut v: [f64; D] = std::array::from_fn(|k| -scale * grad[k]);
+            let len = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+            if len > limit {
+                for x in &mut v {
+                    *x *= limit / len;
+                }
+            }
+            *dri = (0..D).map(|k| v[k] * grad_rho[k]).sum::<f64>();
+            *dvi = std::array::from_fn(|a| (0..D).map(|k| v[k] * grad_v[a][k]).sum::<f64>());
+            *out = v;
+        });
 }
