@@ -74,8 +74,14 @@ pub fn extrapolate<const D: usize>(
                 sw += w;
                 sp += w * (inp.p[j] + inp.rho[j] * gd);
             }
-            // Walls above a free surface would extrapolate suction: clamp at 0.
-            *p = if sw > 0.0 { (sp / sw).max(0.0) } else { 0.0 };
+            // Not clamped at 0: a wall above the free surface takes the
+            // hydrostatic field's suction, which cancels in the pair term
+            // `p_i / rho_i^2 + p_w / rho_w^2` the pressure of a surface
+            // particle beside it. Clamped, the side walls above a tank's
+            // surface pushed its top corner particles off (0.5 m/s^2 at
+            // H/dx = 20) and set the tank sloshing: 8.9e-3 sqrt(g H) at
+            // t = 0.25 against 3.3e-3 without the clamp.
+            *p = if sw > 0.0 { sp / sw } else { 0.0 };
             *rw = rho_of_p(*p);
         });
     no_slip_velocity(inp, vw);

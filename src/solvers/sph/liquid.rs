@@ -1321,7 +1321,7 @@ mod tests {
             "hydrostatic tank 2D wcsph H/dx = 20: layer-mean pressure error {err:.4} of rho0 g H (worst frame of t = 0.5-1; single particles {single:.4} at t = 1), surface {:.4}, max speed {v:.2e} sqrt(gH)",
             represented_surface(&s)
         );
-        // Measured 0.0069 at H/dx = 20 (0.0252 before: at h/dx = 1.3 the
+        // Measured 0.0026 at H/dx = 20 (0.0252 before: at h/dx = 1.3 the
         // lattice gradient sum of Wendland C2 is 0.974, and the column
         // needed a 2.6 % steeper gradient; the "free-surface offset" was
         // that). The bound: 1 %.
@@ -1331,9 +1331,18 @@ mod tests {
         );
     }
 
-    /// The settling target for both methods, not met yet.
+    /// The settling target for both methods, not met yet:
+    /// frames every 0.25 to t = 2 from the hydrostatic start, the last one
+    /// checked. Measured (max speed / sqrt(g H)): wcsph 3.3e-3 at t = 0.25,
+    /// 0.9-1.3e-3 from t = 0.75 to 1.5, then 3e-3 at t = 2 (was ~2e-2): a
+    /// pair of cells along the side walls (down 1.5 dx from the wall, up
+    /// 3.5 dx from it) grows at about 1/s, with or without density
+    /// diffusion and shifting, faster without artificial viscosity; dfsph
+    /// 1.1e-2 (was 3.35e-2), the two layers under the free surface, short
+    /// of neighbours, falling by half a spacing and setting the column
+    /// sloshing.
     #[test]
-    #[ignore = "spurious currents; target 1e-3 sqrt(gH) not met"]
+    #[ignore = "spurious currents reach 3.3e-3 (wcsph) and 1.1e-2 (dfsph) sqrt(gH) at t = 2; target 1e-3 not met"]
     fn hydrostatic_tank_particles_stay_at_rest() {
         let mut speeds = Vec::new();
         for method in ["", DFSPH_TANK] {
@@ -1393,7 +1402,7 @@ mod tests {
             "dam break 2D a/16: Martin & Moyce mean deviation {:.1}%",
             100.0 * dev
         );
-        // Measured 5.9 % (7.3 % at h/dx = 1.3); dfsph: dfsph_dam_break_2d.
+        // Measured 5.8 % (7.3 % at h/dx = 1.3); dfsph: dfsph_dam_break_2d.
         // The bound: 8 %.
         assert!(
             dev < 0.08,
@@ -1538,7 +1547,7 @@ mod tests {
         );
         // Measured 1.11e-2 sqrt(gH) (3.35e-2 before h/dx = 1.5 and the
         // hydrostatic start): the settling target 1e-3 is missed by 10x
-        // (wcsph: 4e-3); the column keeps sloshing. Bound: 5e-2.
+        // (wcsph: 3.3e-3); the column keeps sloshing. Bound: 5e-2.
         assert!(v < 5e-2, "max speed {v:.2e} sqrt(gH) after settling");
         // Every frame's last density solve reached its tolerance (1e-4).
         assert!(worst <= 1e-4, "density solve ended at {worst:.2e}");
