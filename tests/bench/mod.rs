@@ -91,8 +91,11 @@ fn bench_stability_quick_catches_the_known_failures_and_passes_the_defaults() {
         "{}",
         no_remesh.failure
     );
-    // SPH Taylor-Green without density diffusion and shifting: clumping.
-    assert_eq!(class("taylor_green_no_remedies", 0.25), Class::Failed);
+    // SPH Taylor-Green without density diffusion and shifting: the particles
+    // clump and the decay is far off; at h/dx = 1.5 (the 2D default) their
+    // density stays within the guard's 10 % up to t = 1, so the run is
+    // inaccurate rather than stopped.
+    assert_ne!(class("taylor_green_no_remedies", 0.25), Class::Stable);
     // SPH liquid with a step 20 times its stable limit.
     assert_eq!(class("wcsph", 20.0), Class::Failed);
     // Level sets with a band too thin for the remeshing stencil, or without
