@@ -8,21 +8,30 @@
 //! puts neighbours next to each other in memory; after the first step the
 //! permutation is close to the identity.
 //!
+//! [`CellList::adopt_order`] then declares the permuted arrays sorted, so
+//! no second sort is needed and the particles of consecutive cells are
+//! consecutive indices. [`CellList::sort_split`] also puts, within each
+//! cell, the moving particles before the static ones (walls): pairs of two
+//! static particles, which no sum reads, are then left out of the lists.
+//!
 //! [`NeighbourList::build`] then writes, for each particle, the indices of
 //! the particles within the radius (compressed rows: `start`, `idx`),
-//! scanning the `3^D` cells around it. Axes may be periodic (minimum-image
-//! distances). Particles outside the grid are clamped into its edge cells
-//! (the solver's guard reports them).
+//! scanning the `(2 reach + 1)^D` cells around it (cells of side `radius /
+//! reach`, [`CellList::with_reach`]) as runs of consecutive cells along
+//! axis 0. Axes may be periodic (minimum-image distances). Particles
+//! outside the grid are clamped into its edge cells (the solver's guard
+//! reports them).
 //!
-//! Cost: `sort` is O(N + C) for C cells; `build` is O(N k 3^D / (cell
-//! volume / search volume)) distance evaluations, two passes (count, fill).
-//! Nothing is allocated once the arrays have reached their size.
+//! Cost: `sort` is O(N + C) for C cells; `build` is one pass of about 6.4
+//! (reach 1) or 3.7 (reach 2) distance evaluations per pair in 3D, and a
+//! copy. Nothing is allocated once the arrays have reached their size.
 
 use rayon::prelude::*;
 
 /// Chunks of the counting sort: fixed, so that the order is deterministic
-/// whatever the number of threads.
-const CHUNKS: usize = 8;
+/// whatever the number of threads. Few, because the prefix sum is serial
+/// over `CHUNKS` times the cells (a fine grid has many, mostly empty).
+const CHUNKS: usize = 2;
 
 /// A raw pointer that may be shared across the sort's and the fill's
 /// threads, which write disjoint entries.
@@ -53,7 +62,20 @@ pub struct CellList<const D: usize> {
     counts: Vec<u32>,
     cell_start: Vec<u32>,
     order: Vec<u32>,
+    scratch_cells: Vec<u32>,
+    /// Whether the last sort split every cell into its moving particles
+    /// and then its static ones ([`CellList::sort_split`]): `cell_of`
+    /// then holds `2 cell + static`, and `cell_start` has `2 C + 1` entries.
+    split: bool,
+    /// Whether `order` is the identity (the arrays were permuted into cell
+    /// order by [`CellList::adopt_order`]): candidates are then index ranges.
+    identity: bool,
+    /// Cells searched on each side: cells are at least `radius / reach`.
+    reach: usize,
 }
+
+/// Largest [`CellList::with_reach`].
+pub const MAX_REACH: usize = 3;
 
 impl<const D: usize> CellList<D> {
     /// A grid over `[lo, hi]` with cells of side at least `radius`.
@@ -64,6 +86,25 @@ impl<const D: usize> CellList<D> {
         radius: f64,
         periodic: [bool; D],
     ) -> Result<Self, String> {
+        Self::with_reach(lo, hi, radius, periodic, 1)
+    }
+
+    /// As [`CellList::new`] with cells of side at least `radius / reach`,
+    /// searched `reach` cells on each side (`1..=MAX_REACH`): finer cells
+    /// follow the search sphere more closely. In 3D a search visits
+    /// `(2 reach + 1)^3 / reach^3` cubes of the radius, 27 at reach 1 and
+    /// 15.6 at reach 2, against a sphere of 4.19: 6.4 and 3.7 candidates
+    /// per neighbour. Periodic axes need at least `2 reach + 1` cells.
+    pub fn with_reach(
+        lo: [f64; D],
+        hi: [f64; D],
+        radius: f64,
+        periodic: [bool; D],
+        reach: usize,
+    ) -> Result<Self, String> {
+        if !(1..=MAX_REACH).contains(&reach) {
+            return Err(format!("reach must be in 1..={MAX_REACH}, got {reach}"));
+        }
         let mut c = CellList {
             lo,
             len: [1.0; D],
@@ -74,6 +115,10 @@ impl<const D: usize> CellList<D> {
             counts: Vec::new(),
             cell_start: Vec::new(),
             order: Vec::new(),
+            scratch_cells: Vec::new(),
+            split: false,
+            identity: false,
+            reach,
         };
         c.reshape(lo, hi, radius)?;
         Ok(c)
@@ -88,15 +133,17 @@ impl<const D: usize> CellList<D> {
         let mut n = [1usize; D];
         let mut cell = [radius; D];
         let mut len = [0.0; D];
+        let side = radius / self.reach as f64;
+        let min_cells = 2 * self.reach + 1;
         for a in 0..D {
             len[a] = hi[a] - lo[a];
             if !(len[a].is_finite() && len[a] > 0.0) {
                 return Err(format!("box axis {a} is empty: [{}, {}]", lo[a], hi[a]));
             }
-            n[a] = ((len[a] / radius).floor() as usize).max(1);
-            if self.periodic[a] && n[a] < 3 {
+            n[a] = ((len[a] / side).floor() as usize).max(1);
+            if self.periodic[a] && n[a] < min_cells {
                 return Err(format!(
-                    "periodic axis {a} of length {} needs at least 3 cells of {radius}",
+                    "periodic axis {a} of length {} needs at least {min_cells} cells of {side}",
                     len[a]
                 ));
             }
@@ -173,15 +220,34 @@ impl<const D: usize> CellList<D> {
     /// Bins the particles at `pos` (one array per axis) by cell: a parallel
     /// counting sort. Cost O(N + CHUNKS C).
     pub fn sort(&mut self, pos: &[Vec<f64>; D]) {
+        self.sort_keys(pos, None);
+    }
+
+    /// As [`CellList::sort`], and within every cell the moving particles
+    /// (`fixed[i] == 0`) first, then the static ones: for particles that
+    /// need no pairs among themselves (e.g. wall particles whose values all
+    /// come from the fluid). [`NeighbourList::build`] then leaves out the
+    /// pairs of two static particles, and the rows of static particles
+    /// scan only the moving particles of their cells. Cost O(N + 2 CHUNKS C).
+    pub fn sort_split(&mut self, pos: &[Vec<f64>; D], fixed: &[u32]) {
+        self.sort_keys(pos, Some(fixed));
+    }
+
+    fn sort_keys(&mut self, pos: &[Vec<f64>; D], fixed: Option<&[u32]>) {
         let np = pos[0].len();
-        let nc = self.n_cells();
+        self.split = fixed.is_some();
+        let nc = self.n_cells() << self.split as usize;
         self.cell_of.resize(np, 0);
         {
             let mut cell_of = std::mem::take(&mut self.cell_of);
             let me = &*self;
             cell_of.par_iter_mut().enumerate().for_each(|(i, c)| {
                 let p: [f64; D] = std::array::from_fn(|a| pos[a][i]);
-                *c = me.linear(&me.coords(&p)) as u32;
+                let l = me.linear(&me.coords(&p)) as u32;
+                *c = match fixed {
+                    Some(f) => 2 * l + (f[i] != 0) as u32,
+                    None => l,
+                };
             });
             self.cell_of = cell_of;
         }
@@ -227,6 +293,110 @@ impl<const D: usize> CellList<D> {
                     offsets[c] += 1;
                 }
             });
+        self.identity = false;
+    }
+
+    /// Declares that every particle array has been permuted by `order`
+    /// ([`CellList::permute`]): particle `k` is now the `k`-th in cell
+    /// order, so the cells stay valid for the permuted positions without a
+    /// second sort, and `order` becomes the identity (candidates are then
+    /// contiguous index ranges). Cost O(N).
+    pub fn adopt_order(&mut self) {
+        let np = self.order.len();
+        self.scratch_cells.resize(np, 0);
+        let (order, cell_of) = (&self.order, &self.cell_of);
+        self.scratch_cells
+            .par_iter_mut()
+            .zip(order.par_iter())
+            .for_each(|(s, &o)| *s = cell_of[o as usize]);
+        std::mem::swap(&mut self.cell_of, &mut self.scratch_cells);
+        self.order
+            .par_iter_mut()
+            .enumerate()
+            .for_each(|(k, o)| *o = k as u32);
+        self.identity = true;
+    }
+
+    /// The cell coordinates of linear cell index `l`.
+    #[inline]
+    fn unlinear(&self, mut l: usize) -> [usize; D] {
+        let mut c = [0usize; D];
+        for (ca, &na) in c.iter_mut().zip(&self.n) {
+            *ca = l % na;
+            l /= na;
+        }
+        c
+    }
+
+    /// Calls `f(lo, hi)` for the runs `order[lo..hi]` of particles in the
+    /// `(2 reach + 1)^D` cells around cell `cell`, in the order of
+    /// [`CellList::for_each_candidate`]: the cells consecutive along axis 0
+    /// are consecutive in `order`, so there are `(2 reach + 1)^(D-1)` runs
+    /// (more where a periodic axis 0 wraps). With a split sort,
+    /// `only_moving` restricts the runs to the moving particles of each
+    /// cell (one run per cell).
+    #[inline]
+    fn for_each_run(&self, cell: usize, only_moving: bool, mut f: impl FnMut(usize, usize)) {
+        let c = self.unlinear(cell);
+        let r = self.reach as i64;
+        let width = 2 * self.reach + 1;
+        let rows = width.pow(D as u32 - 1);
+        let n0 = self.n[0] as i64;
+        // Spans of axis 0: one (clipped) span, or single cells where a
+        // periodic axis wraps.
+        let mut spans = [(0usize, 0usize); 2 * MAX_REACH + 1];
+        let n_spans = {
+            let (lo, hi) = (c[0] as i64 - r, c[0] as i64 + r);
+            if self.periodic[0] && (lo < 0 || hi >= n0) {
+                for (s, k) in spans.iter_mut().zip(lo..=hi) {
+                    let k = k.rem_euclid(n0) as usize;
+                    *s = (k, k);
+                }
+                width
+            } else {
+                spans[0] = (lo.max(0) as usize, hi.min(n0 - 1) as usize);
+                1
+            }
+        };
+        'rows: for m in 0..rows {
+            let mut mm = m;
+            let mut nc = c;
+            for a in 1..D {
+                let off = (mm % width) as i64 - r;
+                mm /= width;
+                let mut k = c[a] as i64 + off;
+                let n = self.n[a] as i64;
+                if self.periodic[a] {
+                    k = k.rem_euclid(n);
+                } else if k < 0 || k >= n {
+                    continue 'rows;
+                }
+                nc[a] = k as usize;
+            }
+            for &(lo, hi) in &spans[..n_spans] {
+                nc[0] = lo;
+                let l_lo = self.linear(&nc);
+                let l_hi = l_lo + (hi - lo);
+                if !self.split {
+                    let (a, b) = (self.cell_start[l_lo], self.cell_start[l_hi + 1]);
+                    if b > a {
+                        f(a as usize, b as usize);
+                    }
+                } else if !only_moving {
+                    let (a, b) = (self.cell_start[2 * l_lo], self.cell_start[2 * l_hi + 2]);
+                    if b > a {
+                        f(a as usize, b as usize);
+                    }
+                } else {
+                    for l in l_lo..=l_hi {
+                        let (a, b) = (self.cell_start[2 * l], self.cell_start[2 * l + 1]);
+                        if b > a {
+                            f(a as usize, b as usize);
+                        }
+                    }
+                }
+            }
+        }
     }
 
     /// Applies the sort to one particle array: `field[k] <- field[order[k]]`,
@@ -250,17 +420,19 @@ impl<const D: usize> CellList<D> {
         std::mem::swap(field, scratch);
     }
 
-    /// Calls `f(j)` for every particle `j` in the cells around `p`.
+    /// Calls `f(j)` for every particle `j` in the `(2 reach + 1)^D` cells
+    /// around `p`.
     #[inline]
     pub fn for_each_candidate(&self, p: &[f64; D], mut f: impl FnMut(usize)) {
         let c = self.coords(p);
-        let total = 3usize.pow(D as u32);
+        let width = 2 * self.reach + 1;
+        let total = width.pow(D as u32);
         'cells: for m in 0..total {
             let mut mm = m;
             let mut nc = [0usize; D];
             for a in 0..D {
-                let off = (mm % 3) as i64 - 1;
-                mm /= 3;
+                let off = (mm % width) as i64 - self.reach as i64;
+                mm /= width;
                 let mut k = c[a] as i64 + off;
                 let n = self.n[a] as i64;
                 if self.periodic[a] {
@@ -271,12 +443,17 @@ impl<const D: usize> CellList<D> {
                 nc[a] = k as usize;
             }
             let l = self.linear(&nc);
-            for k in self.cell_start[l]..self.cell_start[l + 1] {
+            let sh = self.split as usize;
+            for k in self.cell_start[l << sh]..self.cell_start[(l + 1) << sh] {
                 f(self.order[k as usize] as usize);
             }
         }
     }
 }
+
+/// Particles per task of [`NeighbourList::build`]: fixed, so that the
+/// lists do not depend on the number of threads.
+const BUILD_CHUNK: usize = 512;
 
 /// For each particle, the indices of the others within a radius
 /// (compressed rows).
@@ -284,6 +461,10 @@ impl<const D: usize> CellList<D> {
 pub struct NeighbourList {
     start: Vec<u32>,
     idx: Vec<u32>,
+    /// One buffer per chunk of particles, kept between builds.
+    chunks: Vec<Vec<u32>>,
+    /// The candidate runs of each chunk's current cell, kept between builds.
+    runs: Vec<Vec<(u32, u32)>>,
 }
 
 impl NeighbourList {
@@ -293,15 +474,28 @@ impl NeighbourList {
         &self.idx[self.start[i] as usize..self.start[i + 1] as usize]
     }
 
+    /// The row offsets: the neighbours of `i` are entries
+    /// `start[i]..start[i + 1]` of [`NeighbourList::indices`].
+    pub fn starts(&self) -> &[u32] {
+        &self.start
+    }
+
+    /// All the rows, concatenated.
+    pub fn indices(&self) -> &[u32] {
+        &self.idx
+    }
+
     /// Total number of pairs (each counted from both sides).
     pub fn n_pairs(&self) -> usize {
         self.idx.len()
     }
 
     /// Rebuilds the lists of the particles at `pos` within `radius`, using
-    /// `cells` sorted on the same positions. Two parallel passes.
+    /// `cells` sorted on the same positions (after a split sort, without
+    /// the pairs of two static particles).
     pub fn build<const D: usize>(&mut self, cells: &CellList<D>, pos: &[Vec<f64>; D], radius: f64) {
-        self.build_with(cells, pos, |_| radius);
+        let rr = radius * radius;
+        self.build_impl(cells, pos, Some(rr), |_, _, r2| r2 < rr);
     }
 
     /// As [`NeighbourList::build`] with a radius per particle: `i` and `j`
@@ -315,33 +509,131 @@ impl NeighbourList {
     ) where
         R: Fn(usize) -> f64 + Sync,
     {
-        let np = pos[0].len();
-        let point = |i: usize| -> [f64; D] { std::array::from_fn(|a| pos[a][i]) };
-        let near = |i: usize, p: &[f64; D], ri: f64, j: usize| -> bool {
-            if j == i {
-                return false;
-            }
-            let d = cells.delta(p, &point(j));
-            let r2 = d.iter().map(|x| x * x).sum::<f64>();
-            let rj = radius(j);
-            let rr = ri.max(rj);
+        self.build_impl(cells, pos, None, |i, j, r2| {
+            let rr = radius(i).max(radius(j));
             r2 < rr * rr
-        };
+        });
+    }
+
+    /// One pass: each chunk of [`BUILD_CHUNK`] particles scans, particle by
+    /// particle, the runs of its `(2 reach + 1)^D` surrounding cells
+    /// (contiguous positions once the arrays are in cell order; computed
+    /// once per cell and kind) into its own buffer and counts; a prefix sum
+    /// places the chunks, which are then copied into `idx` in parallel.
+    /// Cost: about `(2 reach + 1)^D / (reach^D sphere volume)` distance
+    /// evaluations per pair (6.4 in 3D at reach 1, 3.7 at reach 2), then
+    /// one 4-byte copy per pair. No allocation once the buffers have
+    /// reached their size.
+    fn build_impl<const D: usize>(
+        &mut self,
+        cells: &CellList<D>,
+        pos: &[Vec<f64>; D],
+        fixed_rr: Option<f64>,
+        keep: impl Fn(usize, usize, f64) -> bool + Sync,
+    ) {
+        let np = pos[0].len();
+        let n_chunks = np.div_ceil(BUILD_CHUNK);
+        if self.chunks.len() < n_chunks {
+            self.chunks.resize_with(n_chunks, Vec::new);
+        }
         self.start.resize(np + 1, 0);
         self.start[0] = 0;
+        let periodic = cells.periodic.iter().any(|&p| p);
+        let identity = cells.identity && cells.order.len() == np;
+        if self.runs.len() < n_chunks {
+            self.runs.resize_with(n_chunks, Vec::new);
+        }
         self.start[1..]
-            .par_iter_mut()
+            .par_chunks_mut(BUILD_CHUNK)
+            .zip(self.chunks[..n_chunks].par_iter_mut())
+            .zip(self.runs[..n_chunks].par_iter_mut())
             .enumerate()
-            .for_each(|(i, s)| {
-                let p = point(i);
-                let ri = radius(i);
-                let mut n = 0u32;
-                cells.for_each_candidate(&p, |j| {
-                    if near(i, &p, ri, j) {
-                        n += 1;
+            .for_each(|(c, ((counts, buf), runs))| {
+                buf.clear();
+                // The runs of the last key: consecutive particles mostly
+                // share their cell (and kind), and then their runs.
+                let mut last_key = usize::MAX;
+                let first = c * BUILD_CHUNK;
+                for (o, n) in counts.iter_mut().enumerate() {
+                    let i = first + o;
+                    let p: [f64; D] = std::array::from_fn(|a| pos[a][i]);
+                    // The sort's cell of particle i (permuted with it), and
+                    // whether it is static (split sort).
+                    let key = cells.cell_of[i] as usize;
+                    if key != last_key {
+                        let (cell, fixed) = if cells.split {
+                            (key >> 1, key & 1 == 1)
+                        } else {
+                            (key, false)
+                        };
+                        runs.clear();
+                        cells.for_each_run(cell, fixed, |lo, hi| runs.push((lo as u32, hi as u32)));
+                        last_key = key;
                     }
-                });
-                *s = n;
+                    let before = buf.len();
+                    if let (true, false, Some(rr)) = (identity, periodic, fixed_rr) {
+                        // The common case (arrays in cell order, no periodic
+                        // axis, one radius): distances of a block of
+                        // consecutive candidates in one vectorisable loop
+                        // per axis, then the selection.
+                        const BLOCK: usize = 16;
+                        let mut r2 = [0.0f64; BLOCK];
+                        for &(lo, hi) in runs.iter() {
+                            let (mut j0, hi) = (lo as usize, hi as usize);
+                            while j0 < hi {
+                                let len = (hi - j0).min(BLOCK);
+                                r2[..len].fill(0.0);
+                                for (a, &pa) in p.iter().enumerate() {
+                                    let q = &pos[a][j0..j0 + len];
+                                    for (r, &q) in r2[..len].iter_mut().zip(q) {
+                                        let x = pa - q;
+                                        *r += x * x;
+                                    }
+                                }
+                                for (t, &r) in r2[..len].iter().enumerate() {
+                                    if r < rr && j0 + t != i {
+                                        buf.push((j0 + t) as u32);
+                                    }
+                                }
+                                j0 += len;
+                            }
+                        }
+                        *n = (buf.len() - before) as u32;
+                        continue;
+                    }
+                    let mut test = |j: usize| {
+                        if j == i {
+                            return;
+                        }
+                        let r2 = if periodic {
+                            let q: [f64; D] = std::array::from_fn(|a| pos[a][j]);
+                            cells.delta(&p, &q).iter().map(|x| x * x).sum::<f64>()
+                        } else {
+                            let mut r2 = 0.0;
+                            for a in 0..D {
+                                let x = p[a] - pos[a][j];
+                                r2 += x * x;
+                            }
+                            r2
+                        };
+                        if keep(i, j, r2) {
+                            buf.push(j as u32);
+                        }
+                    };
+                    for &(lo, hi) in runs.iter() {
+                        let (lo, hi) = (lo as usize, hi as usize);
+                        if identity {
+                            for j in lo..hi {
+                                test(j);
+                            }
+                        } else {
+                            for &j in &cells.order[lo..hi] {
+                                test(j as usize);
+                            }
+                        }
+                    }
+                    *n = (buf.len() - before) as u32;
+                }
             });
         for i in 0..np {
             self.start[i + 1] += self.start[i];
@@ -349,18 +641,16 @@ impl NeighbourList {
         self.idx.resize(self.start[np] as usize, 0);
         let out = SharedMut(self.idx.as_mut_ptr());
         let start = &self.start;
-        (0..np).into_par_iter().for_each(|i| {
-            let p = point(i);
-            let ri = radius(i);
-            let mut k = start[i] as usize;
-            cells.for_each_candidate(&p, |j| {
-                if near(i, &p, ri, j) {
-                    // SAFETY: particle i owns [start[i], start[i + 1]).
-                    unsafe { out.write(k, j as u32) };
-                    k += 1;
+        self.chunks[..n_chunks]
+            .par_iter()
+            .enumerate()
+            .for_each(|(c, buf)| {
+                let at = start[c * BUILD_CHUNK] as usize;
+                for (k, &j) in buf.iter().enumerate() {
+                    // SAFETY: chunk c owns [start[first], start[first + len]).
+                    unsafe { out.write(at + k, j) };
                 }
             });
-        });
     }
 }
 
@@ -396,7 +686,25 @@ mod tests {
     }
 
     fn check<const D: usize>(pos: [Vec<f64>; D], r: f64, periodic: [bool; D], what: &str) {
-        let mut cells = CellList::<D>::new([0.0; D], [1.0; D], r, periodic).unwrap();
+        for reach in 1..=MAX_REACH {
+            check_reach(
+                pos.clone(),
+                r,
+                periodic,
+                reach,
+                &format!("{what}, reach {reach}"),
+            );
+        }
+    }
+
+    fn check_reach<const D: usize>(
+        pos: [Vec<f64>; D],
+        r: f64,
+        periodic: [bool; D],
+        reach: usize,
+        what: &str,
+    ) {
+        let mut cells = CellList::<D>::with_reach([0.0; D], [1.0; D], r, periodic, reach).unwrap();
         cells.sort(&pos);
         // The order is a permutation listing cells in order.
         let mut seen = cells.order().to_vec();
@@ -430,21 +738,38 @@ mod tests {
             cells.permute(m, &mut s);
         }
         cells.permute_u32(&mut ids, &mut su);
+        let fresh = CellList::<D>::new([0.0; D], [1.0; D], r, periodic).unwrap();
+        let compare = |nl: &NeighbourList, how: &str| {
+            for k in 0..ids.len() {
+                let mut got: Vec<u32> = nl.of(k).iter().map(|&j| ids[j as usize]).collect();
+                got.sort_unstable();
+                assert_eq!(
+                    got,
+                    brute(&fresh, &pos, r, ids[k] as usize),
+                    "{what}, {how}: neighbours of particle {k} differ from brute force"
+                );
+            }
+        };
+        // Without a second sort: the cells adopt the permuted order.
+        cells.adopt_order();
+        assert!(cells
+            .order()
+            .iter()
+            .enumerate()
+            .all(|(k, &o)| o as usize == k));
+        nl.build(&cells, &moved, r);
+        compare(&nl, "adopted order");
+        // A fresh sort of the permuted arrays gives the same lists.
+        let adopted = nl.clone();
         cells.sort(&moved);
         nl.build(&cells, &moved, r);
-        for k in 0..ids.len() {
-            let mut got: Vec<u32> = nl.of(k).iter().map(|&j| ids[j as usize]).collect();
-            got.sort_unstable();
-            assert_eq!(
-                got,
-                brute(
-                    &CellList::<D>::new([0.0; D], [1.0; D], r, periodic).unwrap(),
-                    &pos,
-                    r,
-                    ids[k] as usize
-                )
-            );
-        }
+        compare(&nl, "sorted again");
+        assert_eq!(
+            adopted.indices(),
+            nl.indices(),
+            "{what}: adopted and re-sorted lists differ"
+        );
+        assert_eq!(adopted.starts(), nl.starts());
     }
 
     #[test]
@@ -459,6 +784,82 @@ mod tests {
         check(p3, 0.15, [true; 3], "3D random, periodic");
         let p1: [Vec<f64>; 1] = [(0..n).map(|_| rng.next()).collect()];
         check(p1, 0.003, [false], "1D random");
+    }
+
+    #[test]
+    fn split_sort_leaves_out_static_pairs() {
+        // Two species, no pairs within the static one (3D, one periodic
+        // axis), on arrays permuted into cell order and on unsorted ones.
+        let mut rng = SplitMix64(11);
+        let n = 1400;
+        let pos0: [Vec<f64>; 3] = std::array::from_fn(|_| (0..n).map(|_| rng.next()).collect());
+        let kind0: Vec<u32> = (0..n).map(|k| (k % 3 != 0) as u32).collect();
+        let r = 0.13;
+        for permuted in [false, true] {
+            let (mut pos, mut kind) = (pos0.clone(), kind0.clone());
+            let mut cells =
+                CellList::<3>::with_reach([0.0; 3], [1.0; 3], r, [false, false, true], 2).unwrap();
+            cells.sort_split(&pos, &kind);
+            if permuted {
+                let (mut s, mut su) = (Vec::new(), Vec::new());
+                for p in pos.iter_mut() {
+                    cells.permute(p, &mut s);
+                }
+                cells.permute_u32(&mut kind, &mut su);
+                cells.adopt_order();
+                // Within each cell the moving particles come first.
+                let mut moving_after_static = 0;
+                for k in 1..n {
+                    if kind[k] == 0 && kind[k - 1] == 1 {
+                        moving_after_static += 1;
+                    }
+                }
+                assert!(moving_after_static < cells.n_cells());
+            }
+            let mut nl = NeighbourList::default();
+            nl.build(&cells, &pos, r);
+            let (mut pairs, mut kept) = (0, 0);
+            for i in 0..n {
+                let mut all = brute(&cells, &pos, r, i);
+                pairs += all.len();
+                all.retain(|&j| kind[i] == 0 || kind[j as usize] == 0);
+                kept += all.len();
+                let mut got = nl.of(i).to_vec();
+                got.sort_unstable();
+                assert_eq!(got, all, "particle {i}, permuted {permuted}");
+            }
+            assert!(kept > n && kept < pairs, "{kept} of {pairs} pairs kept");
+        }
+    }
+
+    #[test]
+    fn variable_radii_match_brute_force() {
+        // r_ij < max(r_i, r_j), unsorted arrays (order not the identity).
+        let mut rng = SplitMix64(3);
+        let n = 1100;
+        let pos: [Vec<f64>; 2] = std::array::from_fn(|_| (0..n).map(|_| rng.next()).collect());
+        let radius: Vec<f64> = (0..n).map(|_| 0.02 + 0.04 * rng.next()).collect();
+        let mut cells = CellList::<2>::new([0.0; 2], [1.0; 2], 0.06, [false, true]).unwrap();
+        cells.sort(&pos);
+        let mut nl = NeighbourList::default();
+        nl.build_with(&cells, &pos, |i| radius[i]);
+        let mut pairs = 0;
+        for i in 0..n {
+            let p = [pos[0][i], pos[1][i]];
+            let want: Vec<u32> = (0..n)
+                .filter(|&j| {
+                    let d = cells.delta(&p, &[pos[0][j], pos[1][j]]);
+                    let rr = radius[i].max(radius[j]);
+                    j != i && d[0] * d[0] + d[1] * d[1] < rr * rr
+                })
+                .map(|j| j as u32)
+                .collect();
+            let mut got = nl.of(i).to_vec();
+            got.sort_unstable();
+            pairs += want.len();
+            assert_eq!(got, want, "particle {i}");
+        }
+        assert!(pairs > n, "only {pairs} pairs");
     }
 
     #[test]
