@@ -58,11 +58,16 @@
 //! ([`super::adami2012_walls::no_slip_velocity`]).
 //!
 //! Cost per solver iteration: two sweeps over the fluid's neighbour pairs
-//! (the velocity update, about 15 flops per pair, and the density rate,
-//! about 10), one sweep over the walls' pairs (their pressure, about 8),
-//! and O(N) besides; per step, one more sweep for `rho` and `alpha` and one
-//! for the non-pressure forces, plus the neighbour search. Nothing is
-//! allocated: every buffer lives in [`Buffers`].
+//! (the velocity update, about 12 flops per pair, and the density rate,
+//! about 12), both reading the stored gradient factors of [`Pairs`] (12
+//! bytes per pair: index and factor) and gathering the neighbours'
+//! positions and `k / rho` or velocities (local after the cell sort), one
+//! sweep over the walls' pairs (their pressure, about 8 flops), and O(N)
+//! besides; per step, one sweep that stores the pairs' kernel values and
+//! gradient factors (one square root and one kernel evaluation per pair),
+//! one more for `rho` and `alpha` and one for the non-pressure forces,
+//! plus the neighbour search.
+//! Nothing is allocated: every buffer lives in [`Buffers`] and [`Pairs`].
 use rayon::prelude::*;
 
 use crate::core::neighbours::{CellList, NeighbourList};
@@ -121,14 +126,125 @@ pub struct Physics<const D: usize> {
     pub n_fluid: usize,
 }
 
+/// The pairs inside the kernel support with their kernel values, built
+/// once per step from the neighbour lists ([`Pairs::build`]) and read by
+/// every sweep of the step (densities, both solves' iterations, forces):
+/// the square root and the kernel polynomial are evaluated once per pair
+/// and step instead of once per pair and sweep. Compressed rows in the
+/// order of the neighbour lists (so sums keep their order). Storing the
+/// gradient vectors too (24 more bytes per pair in 3D) was measured
+/// slower than recomputing `x_i - x_j` from the (cell-sorted, local)
+/// positions: the sweeps are bound by memory traffic.
+#[derive(Debug, Default)]
+pub struct Pairs {
+    start: Vec<u32>,
+    j: Vec<u32>,
+    w: Vec<f64>,
+    f: Vec<f64>,
+}
+
+impl Pairs {
+    /// Keeps the pairs of `nl` with `r_ij` inside the support of `kernel`
+    /// and stores `W_ij` and the gradient factor `F_ij` (`grad W_ij = F_ij
+    /// (x_i - x_j)`). Two parallel passes: a count (one distance per pair)
+    /// and a fill (one distance, one square root and one kernel evaluation
+    /// per pair); 20 bytes per pair. No allocation once sized.
+    pub fn build<const D: usize>(
+        &mut self,
+        pos: &[Vec<f64>; D],
+        nl: &NeighbourList,
+        cells: &CellList<D>,
+        kernel: FixedKernel,
+    ) {
+        let np = pos[0].len();
+        let r2max = kernel.radius() * kernel.radius();
+        let point = |i: usize| -> [f64; D] { std::array::from_fn(|a| pos[a][i]) };
+        let r2 = |xi: &[f64; D], j: usize| -> f64 {
+            cells.delta(xi, &point(j)).iter().map(|x| x * x).sum()
+        };
+        self.start.resize(np + 1, 0);
+        self.start[0] = 0;
+        self.start[1..]
+            .par_iter_mut()
+            .enumerate()
+            .for_each(|(i, n)| {
+                let xi = point(i);
+                *n = nl
+                    .of(i)
+                    .iter()
+                    .filter(|&&j| j as usize != i && r2(&xi, j as usize) < r2max)
+                    .count() as u32;
+            });
+        for i in 0..np {
+            self.start[i + 1] += self.start[i];
+        }
+        let total = self.start[np] as usize;
+        self.j.resize(total, 0);
+        self.w.resize(total, 0.0);
+        self.f.resize(total, 0.0);
+        let out = RowsOut(
+            self.j.as_mut_ptr(),
+            self.w.as_mut_ptr(),
+            self.f.as_mut_ptr(),
+        );
+        let start = &self.start;
+        (0..np).into_par_iter().for_each(|i| {
+            let xi = point(i);
+            let mut k = start[i] as usize;
+            for &j in nl.of(i) {
+                let r2 = r2(&xi, j as usize);
+                if j as usize == i || r2 >= r2max {
+                    continue;
+                }
+                let (w, f) = kernel.w_and_grad(r2.sqrt());
+                // SAFETY: row i owns entries [start[i], start[i + 1]), which
+                // the count pass sized to exactly these pairs.
+                unsafe { out.write(k, j, w, f) };
+                k += 1;
+            }
+        });
+    }
+
+    /// Number of pairs (each counted from both sides).
+    pub fn len(&self) -> usize {
+        self.j.len()
+    }
+
+    /// Whether there are no pairs.
+    pub fn is_empty(&self) -> bool {
+        self.j.is_empty()
+    }
+}
+
+/// The outputs of [`Pairs::build`], shared by its threads, which write
+/// disjoint rows.
+#[derive(Clone, Copy)]
+struct RowsOut(*mut u32, *mut f64, *mut f64);
+// SAFETY: used only to write disjoint rows from different threads.
+unsafe impl Send for RowsOut {}
+unsafe impl Sync for RowsOut {}
+
+impl RowsOut {
+    /// # Safety
+    /// `k` is in bounds and no other thread writes entry `k`.
+    #[inline]
+    unsafe fn write(self, k: usize, j: u32, w: f64, f: f64) {
+        unsafe {
+            *self.0.add(k) = j;
+            *self.1.add(k) = w;
+            *self.2.add(k) = f;
+        }
+    }
+}
+
 /// The particles' geometry for one step.
 pub struct Geometry<'a, const D: usize> {
     /// Positions.
     pub pos: &'a [Vec<f64>; D],
     /// 1 for walls.
     pub kind: &'a [u32],
-    /// Neighbours.
-    pub nl: &'a NeighbourList,
+    /// The pairs inside the support, built on `pos`.
+    pub pairs: &'a Pairs,
     /// Cells (minimum image).
     pub cells: &'a CellList<D>,
     /// Kernel.
@@ -141,23 +257,17 @@ impl<const D: usize> Geometry<'_, D> {
         std::array::from_fn(|a| self.pos[a][i])
     }
 
-    /// Calls `f(j, x_i - x_j, grad factor)` for the neighbours of `i`
-    /// inside the support (`grad W_ij = factor (x_i - x_j)`), with `W_ij`.
+    /// Calls `f(j, x_i - x_j, W_ij, F_ij)` for the neighbours of `i`
+    /// inside the support (`grad W_ij = F_ij (x_i - x_j)`), from the
+    /// stored pairs: three subtractions per pair.
     #[inline]
     fn for_pairs(&self, i: usize, mut f: impl FnMut(usize, [f64; D], f64, f64)) {
         let xi = self.point(i);
-        let r2max = self.kernel.radius() * self.kernel.radius();
-        for &j in self.nl.of(i) {
+        let p = self.pairs;
+        let (lo, hi) = (p.start[i] as usize, p.start[i + 1] as usize);
+        for ((&j, &w), &g) in p.j[lo..hi].iter().zip(&p.w[lo..hi]).zip(&p.f[lo..hi]) {
             let j = j as usize;
-            if j == i {
-                continue;
-            }
             let d = self.cells.delta(&xi, &self.point(j));
-            let r2: f64 = d.iter().map(|x| x * x).sum();
-            if r2 >= r2max {
-                continue;
-            }
-            let (w, g) = self.kernel.w_and_grad(r2.sqrt());
             f(j, d, w, g);
         }
     }
@@ -178,6 +288,9 @@ pub struct Buffers<const D: usize> {
     pub rate: Vec<f64>,
     /// Velocity change of the current iteration.
     pub dv: Vec<[f64; D]>,
+    /// `k_j / rho_j` (fluid) or `kw_b / rho0` (walls) of the current
+    /// pressure update.
+    pub kr: Vec<f64>,
     /// Wall `k` applied so far in the current solve.
     pub kw: Vec<f64>,
     /// Its change in the current iteration.
@@ -209,6 +322,7 @@ impl<const D: usize> Buffers<D> {
             dk: vec![0.0; n],
             rate: vec![0.0; n],
             dv: vec![[0.0; D]; n],
+            kr: vec![0.0; n],
             kw: vec![0.0; n],
             dkw: vec![0.0; n],
             interior: vec![false; n],
@@ -321,17 +435,10 @@ pub fn wall_kappa<const D: usize>(
                 *d = 0.0;
                 return;
             }
-            let xi = g.point(i);
             let (mut sw, mut sk) = (0.0, 0.0);
-            for &j in g.nl.of(i) {
-                let j = j as usize;
-                if g.kind[j] != 0 {
-                    continue;
-                }
-                let dx = g.cells.delta(&xi, &g.point(j));
-                let w = g.kernel.w(dx.iter().map(|x| x * x).sum::<f64>().sqrt());
-                if w == 0.0 {
-                    continue;
+            g.for_pairs(i, |j, dx, w, _| {
+                if g.kind[j] != 0 || w == 0.0 {
+                    return;
                 }
                 let gd: f64 = if hydrostatic {
                     (0..D).map(|a| ph.g[a] * dx[a]).sum()
@@ -340,7 +447,7 @@ pub fn wall_kappa<const D: usize>(
                 };
                 sw += w;
                 sk += w * (k[j] + gd);
-            }
+            });
             let mut kb = if sw > 0.0 { sk / sw } else { 0.0 };
             if ph.free_surface {
                 kb = kb.max(0.0);
@@ -361,26 +468,31 @@ pub fn apply_pressure<const D: usize>(
     k: &[f64],
     kw: &[f64],
     dt: f64,
+    kr: &mut [f64],
     dv: &mut [[f64; D]],
     vel: &mut [Vec<f64>; D],
 ) {
+    // k_j / rho_j of the fluid, kw_b / rho0 of the walls: one O(N) pass,
+    // so that the pair loop has no branch.
+    kr.par_iter_mut().enumerate().for_each(|(j, q)| {
+        *q = if g.kind[j] == 0 {
+            k[j] / rho[j]
+        } else {
+            kw[j] / ph.rho0
+        };
+    });
+    let kr = &*kr;
     dv.par_iter_mut().enumerate().for_each(|(i, out)| {
         *out = [0.0; D];
         if g.kind[i] != 0 {
             return;
         }
-        let ki = k[i] / rho[i];
+        let ki = kr[i];
         let mut a = [0.0; D];
         g.for_pairs(i, |j, d, _, f| {
-            let s = if g.kind[j] == 0 {
-                ki + k[j] / rho[j]
-            } else {
-                ki + kw[j] / ph.rho0
-            };
-            if s != 0.0 {
-                for x in 0..D {
-                    a[x] += s * f * d[x];
-                }
+            let s = ki + kr[j];
+            for x in 0..D {
+                a[x] += s * f * d[x];
             }
         });
         let c = -dt * ph.m;
@@ -470,7 +582,7 @@ pub fn solve_density<const D: usize>(
     }
     b.kw.par_iter_mut().for_each(|k| *k = 0.0);
     wall_kappa(g, ph, &b.kappa, true, &mut b.kw, &mut b.dkw);
-    apply_pressure(g, ph, rho, &b.kappa, &b.dkw, dt, &mut b.dv, vel);
+    apply_pressure(g, ph, rho, &b.kappa, &b.dkw, dt, &mut b.kr, &mut b.dv, vel);
     let predicted = |b: &mut Buffers<D>| {
         // rate <- rho*_i - rho0 = rho_i + dt Drho_i/Dt - rho0
         b.rate
@@ -494,7 +606,7 @@ pub fn solve_density<const D: usize>(
             &mut b.dk,
         );
         wall_kappa(g, ph, &b.kappa, true, &mut b.kw, &mut b.dkw);
-        apply_pressure(g, ph, rho, &b.dk, &b.dkw, dt, &mut b.dv, vel);
+        apply_pressure(g, ph, rho, &b.dk, &b.dkw, dt, &mut b.kr, &mut b.dv, vel);
         density_rate(g, ph, vel, &mut b.rate);
         predicted(b);
         err = mean_residual(g.kind, ph, &b.kappa, &b.rate, ph.n_fluid, ph.rho0);
@@ -544,7 +656,9 @@ pub fn solve_divergence<const D: usize>(
     }
     b.kw.par_iter_mut().for_each(|k| *k = 0.0);
     wall_kappa(g, ph, &b.kappa_v, false, &mut b.kw, &mut b.dkw);
-    apply_pressure(g, ph, rho, &b.kappa_v, &b.dkw, dt, &mut b.dv, vel);
+    apply_pressure(
+        g, ph, rho, &b.kappa_v, &b.dkw, dt, &mut b.kr, &mut b.dv, vel,
+    );
     density_rate(g, ph, vel, &mut b.rate);
     clamp(b);
     let mut err = mean_residual(g.kind, ph, &b.kappa_v, &b.rate, ph.n_fluid, ph.rho0);
@@ -561,7 +675,7 @@ pub fn solve_divergence<const D: usize>(
             &mut b.dk,
         );
         wall_kappa(g, ph, &b.kappa_v, false, &mut b.kw, &mut b.dkw);
-        apply_pressure(g, ph, rho, &b.dk, &b.dkw, dt, &mut b.dv, vel);
+        apply_pressure(g, ph, rho, &b.dk, &b.dkw, dt, &mut b.kr, &mut b.dv, vel);
         density_rate(g, ph, vel, &mut b.rate);
         clamp(b);
         err = mean_residual(g.kind, ph, &b.kappa_v, &b.rate, ph.n_fluid, ph.rho0);

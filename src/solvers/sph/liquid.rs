@@ -16,7 +16,7 @@
 use rayon::prelude::*;
 
 use super::adami2012_walls::{extrapolate, no_slip_velocity, WallInputs};
-use super::dfsph::{self, Buffers, Geometry, Settings, SolveReport};
+use super::dfsph::{self, Buffers, Geometry, Pairs, Settings, SolveReport};
 use super::presets::{Layout, Preset, PRESETS};
 use super::wcsph::{rates, shifting, Physics, State};
 use super::{check_time_section, percentile_abs};
@@ -381,6 +381,8 @@ pub struct Liquid<const D: usize> {
     n_fluid: usize,
     /// `dfsph`: its buffers (empty for `wcsph`) and the last step's solves.
     df: Buffers<D>,
+    /// `dfsph`: the pairs inside the support with their kernel values.
+    pairs: Pairs,
     report: SolveReport,
     /// Seconds spent in each stage of [`Liquid::stage_seconds`].
     timings: [f64; 6],
@@ -443,8 +445,12 @@ impl<const D: usize> Liquid<D> {
             }
         }
         let radius = kernel.radius() * 1.05;
-        let cells =
-            CellList::new(layout.lo, layout.hi, radius, layout.periodic).unwrap_or_else(|_| {
+        // Cells of half the search radius (reach 2: 3.7 candidates per
+        // neighbour in 3D instead of 6.4), or of the radius where a
+        // periodic axis is too short for that.
+        let cells = CellList::with_reach(layout.lo, layout.hi, radius, layout.periodic, 2)
+            .or_else(|_| CellList::new(layout.lo, layout.hi, radius, layout.periodic))
+            .unwrap_or_else(|_| {
                 CellList::new(
                     layout.lo,
                     layout.hi,
@@ -501,6 +507,7 @@ impl<const D: usize> Liquid<D> {
             last_dt: 0.0,
             n_fluid: layout.fluid.len(),
             df,
+            pairs: Pairs::default(),
             report: SolveReport::default(),
             timings: [0.0; 6],
             dt_limit: if dfsph { "cfl" } else { "acoustic" },
@@ -545,7 +552,7 @@ impl<const D: usize> Liquid<D> {
         let g = Geometry {
             pos: &self.pos,
             kind: &self.kind,
-            nl: &self.nl,
+            pairs: &self.pairs,
             cells: &self.cells,
             kernel: self.kernel,
         };
@@ -573,7 +580,7 @@ impl<const D: usize> Liquid<D> {
         let g = Geometry {
             pos: &self.pos,
             kind: &self.kind,
-            nl: &self.nl,
+            pairs: &self.pairs,
             cells: &self.cells,
             kernel: self.kernel,
         };
@@ -609,7 +616,7 @@ impl<const D: usize> Liquid<D> {
         let g = Geometry {
             pos: &self.pos,
             kind: &self.kind,
-            nl: &self.nl,
+            pairs: &self.pairs,
             cells: &self.cells,
             kernel: self.kernel,
         };
@@ -638,7 +645,7 @@ impl<const D: usize> Liquid<D> {
         let g = Geometry {
             pos: &self.pos,
             kind: &self.kind,
-            nl: &self.nl,
+            pairs: &self.pairs,
             cells: &self.cells,
             kernel: self.kernel,
         };
@@ -672,7 +679,7 @@ impl<const D: usize> Liquid<D> {
     }
 
     /// Sorts the particles by cell, permutes every array, rebuilds the
-    /// neighbour lists (radius: kernel support plus a 5 % skin).
+    /// neighbour lists (radius: kernel support, plus a 5 % skin for wcsph).
     /// Cost O(N) for the sort, O(N k) for the lists.
     fn sort_and_search(&mut self) {
         // Periodic axes: wrap positions back into the box.
@@ -684,7 +691,9 @@ impl<const D: usize> Liquid<D> {
                     .for_each(|x| *x = lo + (*x - lo).rem_euclid(len));
             }
         }
-        self.cells.sort(&self.pos);
+        // No sum reads a pair of two wall particles (static, their values
+        // come from the fluid): a split sort leaves them out of the lists.
+        self.cells.sort_split(&self.pos, &self.kind);
         let s = &mut self.scratch;
         for a in 0..D {
             self.cells.permute(&mut self.pos[a], s);
@@ -694,12 +703,21 @@ impl<const D: usize> Liquid<D> {
         self.cells
             .permute_u32(&mut self.kind, &mut self.scratch_u32);
         self.cells.permute_u32(&mut self.id, &mut self.scratch_u32);
-        if matches!(self.config.pressure, Pressure::Dfsph(_)) {
+        let dfsph = matches!(self.config.pressure, Pressure::Dfsph(_));
+        if dfsph {
             self.df.permute(&self.cells, s);
         }
-        self.cells.sort(&self.pos);
+        // The arrays are in cell order now: no second sort.
+        self.cells.adopt_order();
+        // dfsph uses the lists only at the positions they were built on (no
+        // skin needed); wcsph moves the particles through its stages.
+        let skin = if dfsph { 1.0 } else { 1.05 };
         self.nl
-            .build(&self.cells, &self.pos, self.kernel.radius() * 1.05);
+            .build(&self.cells, &self.pos, self.kernel.radius() * skin);
+        if dfsph {
+            self.pairs
+                .build(&self.pos, &self.nl, &self.cells, self.kernel);
+        }
     }
 
     fn cells_periodic(&self, a: usize) -> bool {
