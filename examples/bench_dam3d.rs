@@ -1,11 +1,16 @@
-//! 3D dam break throughput of `sph3d`: particle-steps per second (fluid +
-//! wall particles) and the share of each stage, for `wcsph` and `dfsph`.
-//! Threads: set `RAYON_NUM_THREADS`.
+//! 3D dam break throughput of `sph3d`: particle-steps per second, of the
+//! fluid particles (the count peers report) and of all particles (fluid +
+//! wall), by wall clock and by CPU time of the process (user + system, all
+//! threads), the mean time step and the share of each stage, for `wcsph`
+//! and `dfsph`. Threads: set `RAYON_NUM_THREADS`.
 //!
-//! `cargo run --release --example bench_dam3d -- [steps] [method] [spacings]`
-//! with `method` one of `wcsph`, `dfsph`, `both` (default) and `spacings` a
-//! comma-separated list of `resolution.h` (default `0.0833,0.05,0.0385`,
-//! about 1e4, 3.5e4 and 6.5e4 particles).
+//! `cargo run --release --example bench_dam3d -- [steps] [method] [spacings] [keys]`
+//! with `method` one of `wcsph`, `dfsph`, `both` (default), `spacings` a
+//! comma-separated list of `resolution.h` (default `1/17,1/29,1/37`: about
+//! 1e4, 5e4 and 1e5 fluid particles) and `keys` more `[method]` keys,
+//! separated by `;` (e.g. `h_ratio = 1.0;kernel = "cubic_spline"`, the
+//! support of SPlisHSPlasH's default kernel: 2 spacings). The peers' scripts in `benches/`
+//! take the same spacing and the mean time step printed here.
 use partiflow::scene::Scene;
 use partiflow::solvers::sph::liquid::{Liquid, LiquidConfig};
 use partiflow::solvers::Solver;
@@ -21,12 +26,13 @@ fn main() {
     let spacings: Vec<f64> = args
         .next()
         .map(|s| s.split(',').filter_map(|x| x.parse().ok()).collect())
-        .unwrap_or_else(|| vec![1.0 / 12.0, 1.0 / 20.0, 1.0 / 26.0]);
+        .unwrap_or_else(|| vec![1.0 / 17.0, 1.0 / 29.0, 1.0 / 37.0]);
+    let keys: String = args.next().unwrap_or_default().replace(';', "\n");
     println!("threads {}", rayon::current_num_threads());
     for method in methods {
         for &dx in &spacings {
             let text = format!(
-                "name = \"b\"\nsolver = \"sph3d\"\npreset = \"dam_break\"\n[resolution]\nh = {dx}\n[time]\nend = 1.0\n[method]\npressure = \"{method}\""
+                "name = \"b\"\nsolver = \"sph3d\"\npreset = \"dam_break\"\n[resolution]\nh = {dx}\n[time]\nend = 1.0\n[method]\npressure = \"{method}\"\n{keys}"
             );
             let scene = Scene::parse(&text).unwrap();
             let mut s = Liquid::<3>::new(LiquidConfig::<3>::from_scene(&scene).unwrap());
@@ -40,6 +46,7 @@ fn main() {
             let t0 = s.stage_seconds();
             let (mut iters, mut div) = (0, 0);
             let start = std::time::Instant::now();
+            let (cpu0, t_start) = (cpu_seconds(), s.time());
             for _ in 0..steps {
                 let dt = s.stable_dt();
                 s.step(dt);
@@ -48,6 +55,8 @@ fn main() {
                 div += r.divergence_iterations;
             }
             let wall = start.elapsed().as_secs_f64();
+            let cpu = cpu_seconds() - cpu0;
+            let mean_dt = (s.time() - t_start) / steps as f64;
             let t1 = s.stage_seconds();
             let stages: Vec<String> = t0
                 .iter()
@@ -63,12 +72,32 @@ fn main() {
             } else {
                 String::new()
             };
+            let (fs, ps) = ((fluid * steps) as f64, (n * steps) as f64);
             println!(
-                "{method} fluid {fluid} total {n}: {:.3e} particle-steps/s, t = {:.3}{solves}; {}",
-                (n * steps) as f64 / wall,
+                "{method} dx {dx:.5} fluid {fluid} total {n} dt {mean_dt:.3e}: fluid particle-steps/s {:.3e} wall, {:.3e} per CPU-second ({:.2} cores busy); all particle-steps/s {:.3e} wall; t = {:.3}{solves}; {}",
+                fs / wall,
+                fs / cpu,
+                cpu / wall,
+                ps / wall,
                 s.time(),
                 stages.join(", ")
             );
         }
     }
+}
+
+/// CPU seconds of this process (user + system, all threads) from
+/// `/proc/self/stat` (0 where it cannot be read).
+fn cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    // After the command name (which ends with ')'), utime and stime are
+    // fields 14 and 15 of the line, in clock ticks (100 per second).
+    let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |k: usize| {
+        f.get(k - 3)
+            .and_then(|s| s.parse::<f64>().ok())
+            .unwrap_or(0.0)
+    };
+    (ticks(14) + ticks(15)) / 100.0
 }
