@@ -24,6 +24,6 @@ for dx in "$@"; do
     dt=$(echo "$out" | sed -n 's/^dfsph .* dt \([0-9.e+-]*\):.*/\1/p')
     LD_PRELOAD=/lib/x86_64-linux-gnu/libGLdispatch.so.0 OMP_WAIT_POLICY=PASSIVE OMP_NUM_THREADS=2 \
         "$VENV/bin/python" benches/splishsplash_dam3d.py --dx "$dx" --dt "$dt" --steps "$STEPS" 2>&1 |
-        grep -E '^(splishsplash|fluid box)'
+        grep -E '^(splishsplash|fluid box|Number of boundary particles)'
     RAYON_NUM_THREADS=2 "$TARGET/release/salva-dam3d" "$dx" "$dt" "$STEPS"
 done
