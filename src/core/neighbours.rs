@@ -401,18 +401,12 @@ impl<const D: usize> CellList<D> {
 
     /// Applies the sort to one particle array: `field[k] <- field[order[k]]`,
     /// through `scratch` (resized, not reallocated once big enough).
-    pub fn permute(&self, field: &mut Vec<f64>, scratch: &mut Vec<f64>) {
-        scratch.resize(field.len(), 0.0);
-        scratch
-            .par_iter_mut()
-            .zip(self.order.par_iter())
-            .for_each(|(s, &o)| *s = field[o as usize]);
-        std::mem::swap(field, scratch);
-    }
-
-    /// As [`CellList::permute`], for integer arrays.
-    pub fn permute_u32(&self, field: &mut Vec<u32>, scratch: &mut Vec<u32>) {
-        scratch.resize(field.len(), 0);
+    pub fn permute<T: Copy + Default + Send + Sync>(
+        &self,
+        field: &mut Vec<T>,
+        scratch: &mut Vec<T>,
+    ) {
+        scratch.resize(field.len(), T::default());
         scratch
             .par_iter_mut()
             .zip(self.order.par_iter())
@@ -424,30 +418,12 @@ impl<const D: usize> CellList<D> {
     /// around `p`.
     #[inline]
     pub fn for_each_candidate(&self, p: &[f64; D], mut f: impl FnMut(usize)) {
-        let c = self.coords(p);
-        let width = 2 * self.reach + 1;
-        let total = width.pow(D as u32);
-        'cells: for m in 0..total {
-            let mut mm = m;
-            let mut nc = [0usize; D];
-            for a in 0..D {
-                let off = (mm % width) as i64 - self.reach as i64;
-                mm /= width;
-                let mut k = c[a] as i64 + off;
-                let n = self.n[a] as i64;
-                if self.periodic[a] {
-                    k = k.rem_euclid(n);
-                } else if k < 0 || k >= n {
-                    continue 'cells;
-                }
-                nc[a] = k as usize;
+        let cell = self.linear(&self.coords(p));
+        self.for_each_run(cell, false, |lo, hi| {
+            for &j in &self.order[lo..hi] {
+                f(j as usize);
             }
-            let l = self.linear(&nc);
-            let sh = self.split as usize;
-            for k in self.cell_start[l << sh]..self.cell_start[(l + 1) << sh] {
-                f(self.order[k as usize] as usize);
-            }
-        }
+        });
     }
 }
 
@@ -730,6 +706,20 @@ mod tests {
             pairs > pos[0].len(),
             "{what}: only {pairs} pairs, the test is vacuous"
         );
+        // The candidates of a point hold its neighbours, each once.
+        for i in (0..pos[0].len()).step_by(7) {
+            let p: [f64; D] = std::array::from_fn(|a| pos[a][i]);
+            let mut cand = Vec::new();
+            cells.for_each_candidate(&p, |j| cand.push(j as u32));
+            let mut unique = cand.clone();
+            unique.sort_unstable();
+            unique.dedup();
+            assert_eq!(unique.len(), cand.len(), "{what}: a candidate twice");
+            let missing = brute(&cells, &pos, r, i)
+                .into_iter()
+                .find(|j| unique.binary_search(j).is_err());
+            assert_eq!(missing, None, "{what}: neighbour of {i} not a candidate");
+        }
         // Reordering by cell keeps the neighbour sets (as sets of ids).
         let mut moved = pos.clone();
         let mut ids: Vec<u32> = (0..pos[0].len() as u32).collect();
@@ -737,7 +727,7 @@ mod tests {
         for m in moved.iter_mut() {
             cells.permute(m, &mut s);
         }
-        cells.permute_u32(&mut ids, &mut su);
+        cells.permute(&mut ids, &mut su);
         let fresh = CellList::<D>::new([0.0; D], [1.0; D], r, periodic).unwrap();
         let compare = |nl: &NeighbourList, how: &str| {
             for k in 0..ids.len() {
@@ -805,7 +795,7 @@ mod tests {
                 for p in pos.iter_mut() {
                     cells.permute(p, &mut s);
                 }
-                cells.permute_u32(&mut kind, &mut su);
+                cells.permute(&mut kind, &mut su);
                 cells.adopt_order();
                 // Within each cell the moving particles come first.
                 let mut moving_after_static = 0;

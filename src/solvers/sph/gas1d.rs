@@ -354,8 +354,8 @@ impl Gas1d {
             ] {
                 cells.permute(v, s);
             }
-            cells.permute_u32(&mut self.id, &mut self.scratch_u32);
-            cells.permute_u32(&mut self.wall, &mut self.scratch_u32);
+            cells.permute(&mut self.id, &mut self.scratch_u32);
+            cells.permute(&mut self.wall, &mut self.scratch_u32);
             cells.sort(&pos);
         }
         let (h, sup) = (&self.h, self.config.kernel.support() * 1.25);

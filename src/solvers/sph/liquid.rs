@@ -758,9 +758,8 @@ impl<const D: usize> Liquid<D> {
             self.cells.permute(&mut self.vel[a], s);
         }
         self.cells.permute(&mut self.rho, s);
-        self.cells
-            .permute_u32(&mut self.kind, &mut self.scratch_u32);
-        self.cells.permute_u32(&mut self.id, &mut self.scratch_u32);
+        self.cells.permute(&mut self.kind, &mut self.scratch_u32);
+        self.cells.permute(&mut self.id, &mut self.scratch_u32);
         let dfsph = matches!(self.config.pressure, Pressure::Dfsph(_));
         if dfsph {
             self.df.permute(&self.cells, s);
