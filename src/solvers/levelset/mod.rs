@@ -790,7 +790,7 @@ impl LevelSet {
                 origin: [d[0], d[2], d[4]],
                 h,
                 dim: self.config.dim,
-                pos: [&self.pos[0], &self.pos[1], &self.pos[2]],
+                pos: &self.pos,
                 phi: &self.phi_p,
                 grad: [&self.grad_p[0], &self.grad_p[1], &self.grad_p[2]],
             };

@@ -14,18 +14,58 @@
 //! same way as that of the particle nearest the node. A distance is smooth
 //! on one sheet, so the fit is second order where M4' is biased at O(h).
 //!
-//! Cost: a counting sort of the particles by nearest node (one pass over
-//! the particles and one over the grid), then for each interface node a
-//! scan of the 5^d bins around it; the fit (6 or 10 unknowns) runs only at
-//! the nodes whose stencil holds a particle of the other sheet.
+//! Cost: the cell list's counting sort of the particles (cells of one
+//! spacing, O(N + nodes)), then for each interface node a scan of the 5^d
+//! cells around it; the fit (6 or 10 unknowns) runs only at the nodes whose
+//! stencil holds a particle of the other sheet.
 use rayon::prelude::*;
 
-/// Particles binned by nearest node, and the sheet test's results.
+use crate::core::neighbours::CellList;
+
+/// The particles binned in cells of one spacing, searched two cells on
+/// each side (the M4' reach), in the run's dimension.
+#[derive(Debug)]
+enum Cells {
+    Two(CellList<2>),
+    Three(CellList<3>),
+}
+
+impl Cells {
+    /// Bins `pos` (`pos[2]` unused in 2D) on the grid of `p`; the list is
+    /// made on the first call (a solver's grid never changes).
+    fn sort(slot: &mut Option<Cells>, p: &Particles<'_>) {
+        let cells = slot.get_or_insert_with(|| {
+            let reach = 2.0 * p.h;
+            let hi: [f64; 3] = std::array::from_fn(|a| p.origin[a] + (p.n[a] - 1) as f64 * p.h);
+            // The spacing is positive and reach 2 is allowed: no error.
+            const OK: &str = "a cell list over a grid of positive spacing";
+            if p.dim == 2 {
+                let (lo, hi) = ([p.origin[0], p.origin[1]], [hi[0], hi[1]]);
+                Cells::Two(CellList::with_reach(lo, hi, reach, [false; 2], 2).expect(OK))
+            } else {
+                Cells::Three(CellList::with_reach(p.origin, hi, reach, [false; 3], 2).expect(OK))
+            }
+        });
+        match cells {
+            Cells::Two(c) => c.sort(p.pos[..2].try_into().expect("two axes")),
+            Cells::Three(c) => c.sort(p.pos),
+        }
+    }
+
+    /// Calls `f(k)` for every particle `k` in the cells within two of the
+    /// cell of `x`.
+    fn for_each_candidate(&self, x: [f64; 3], f: impl FnMut(usize)) {
+        match self {
+            Cells::Two(c) => c.for_each_candidate(&[x[0], x[1]], f),
+            Cells::Three(c) => c.for_each_candidate(&x, f),
+        }
+    }
+}
+
+/// The particles' cell list and the refitted nodes (buffers reused).
 #[derive(Debug, Default)]
 pub struct SheetFit {
-    start: Vec<u32>,
-    fill: Vec<u32>,
-    items: Vec<u32>,
+    cells: Option<Cells>,
     fixes: Vec<(usize, f64)>,
 }
 
@@ -40,6 +80,9 @@ const MAX_NEAR: usize = 384;
 /// 1.58 h and 0.66 h; the area change goes from a loss to a gain as the
 /// cosine falls (-7.8%, -6.7%, -6.7%, -2.7% at 1/128). Zalesak's disk
 /// (h = 0.01) changes its area by -0.2997% at -0.7 and -0.301% at -0.8.
+/// (Measured with particles binned by nearest node; with the cell list, -0.7
+/// gives -7.10% and 1.52 h at 1/128, the same at 1/256 and for Zalesak:
+/// rounding moves the 1/128 run by about 0.4% of area.)
 const OTHER_SHEET: f64 = -0.7;
 /// Gradients shorter than this have no direction (medial axis).
 const MIN_GRAD: f64 = 0.2;
@@ -57,7 +100,7 @@ pub struct Particles<'a> {
     /// Dimension (2 or 3).
     pub dim: usize,
     /// Positions (`pos[2]` empty in 2D).
-    pub pos: [&'a [f64]; 3],
+    pub pos: &'a [Vec<f64>; 3],
     /// Carried `phi`.
     pub phi: &'a [f64],
     /// Gradient of `phi` at emission (`grad[2]` empty in 2D).
@@ -162,38 +205,10 @@ impl SheetFit {
     ) -> usize {
         let n = p.n;
         let len = n[0] * n[1] * n[2];
-        let np = p.phi.len();
         let inv_h = 1.0 / p.h;
-        let node_of = |k: usize| -> usize {
-            let mut idx = 0;
-            let mut stride = 1;
-            for (a, &na) in n.iter().enumerate().take(p.dim) {
-                let c = ((p.pos[a][k] - p.origin[a]) * inv_h).round();
-                let c = c.clamp(0.0, (na - 1) as f64) as usize;
-                idx += c * stride;
-                stride *= na;
-            }
-            idx
-        };
-        // Counting sort of the particles by nearest node.
-        self.start.clear();
-        self.start.resize(len + 1, 0);
-        for k in 0..np {
-            self.start[node_of(k) + 1] += 1;
-        }
-        for i in 0..len {
-            self.start[i + 1] += self.start[i];
-        }
-        self.items.resize(np, 0);
-        self.fill.clear();
-        self.fill.extend_from_slice(&self.start[..len]);
-        for k in 0..np {
-            let c = node_of(k);
-            self.items[self.fill[c] as usize] = k as u32;
-            self.fill[c] += 1;
-        }
+        Cells::sort(&mut self.cells, p);
+        let cells = self.cells.as_ref().expect("sorted above");
         let strides = [1, n[0], n[0] * n[1]];
-        let (start, items) = (&self.start, &self.items);
         let phi_ro: &[f64] = phi;
         self.fixes.clear();
         let fixes = (0..len)
@@ -213,41 +228,30 @@ impl SheetFit {
                     p.origin[1] + c[1] as f64 * p.h,
                     p.origin[2] + c[2] as f64 * p.h,
                 ];
-                let lo = |a: usize| if a < p.dim { c[a].saturating_sub(2) } else { 0 };
-                let hi = |a: usize| {
-                    if a < p.dim {
-                        (c[a] + 2).min(n[a] - 1)
-                    } else {
-                        0
-                    }
-                };
                 // Particles within the M4' reach, as offsets in cells.
                 let mut near = [[0.0f64; 3]; MAX_NEAR];
                 let mut ids = [0u32; MAX_NEAR];
                 let mut len_near = 0;
-                for cz in lo(2)..=hi(2) {
-                    for cy in lo(1)..=hi(1) {
-                        for cx in lo(0)..=hi(0) {
-                            let b = cx + n[0] * (cy + n[1] * cz);
-                            for &k in &items[start[b] as usize..start[b + 1] as usize] {
-                                let k = k as usize;
-                                let mut q = [0.0; 3];
-                                let mut inside = true;
-                                for a in 0..p.dim {
-                                    q[a] = (p.pos[a][k] - x[a]) * inv_h;
-                                    inside &= q[a].abs() < 2.0;
-                                }
-                                if inside {
-                                    if len_near == MAX_NEAR {
-                                        return None;
-                                    }
-                                    near[len_near] = q;
-                                    ids[len_near] = k as u32;
-                                    len_near += 1;
-                                }
-                            }
+                let mut overflow = false;
+                cells.for_each_candidate(x, |k| {
+                    let mut q = [0.0; 3];
+                    let mut inside = true;
+                    for a in 0..p.dim {
+                        q[a] = (p.pos[a][k] - x[a]) * inv_h;
+                        inside &= q[a].abs() < 2.0;
+                    }
+                    if inside {
+                        if len_near == MAX_NEAR {
+                            overflow = true;
+                        } else {
+                            near[len_near] = q;
+                            ids[len_near] = k as u32;
+                            len_near += 1;
                         }
                     }
+                });
+                if overflow {
+                    return None;
                 }
                 // The node's sheet is that of the particle nearest to it. A
                 // particle is on the other sheet when its emission gradient
@@ -256,8 +260,13 @@ impl SheetFit {
                 // value is right for both sheets) is on neither.
                 let r2 = |q: &[f64; 3]| q[0] * q[0] + q[1] * q[1] + q[2] * q[2];
                 let (near, ids) = (&near[..len_near], &ids[..len_near]);
-                let nearest =
-                    (0..len_near).min_by(|&u, &v| r2(&near[u]).total_cmp(&r2(&near[v])))?;
+                // Ties go to the lower particle index, whatever the order
+                // the cells list the candidates in.
+                let nearest = (0..len_near).min_by(|&u, &v| {
+                    r2(&near[u])
+                        .total_cmp(&r2(&near[v]))
+                        .then(ids[u].cmp(&ids[v]))
+                })?;
                 let r = ids[nearest] as usize;
                 let g: [f64; 3] =
                     std::array::from_fn(|ax| if ax < p.dim { p.grad[ax][r] } else { 0.0 });

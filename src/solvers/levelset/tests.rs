@@ -165,7 +165,9 @@ fn single_vortex_errors(h: f64) -> (f64, f64, u64, f64) {
 }
 
 /// The target at h = 1/128 (|area change| <= 1%, shape error <= 1 h)
-/// is NOT met: measured -6.72% and 1.50 h (503 steps), against +22.2% and
+/// is NOT met: measured -7.10% and 1.52 h (503 steps; -6.72% and 1.50 h
+/// with an earlier candidate order in the refit: rounding moves this run
+/// by about 0.4% of area), against +22.2% and
 /// 2.44 h with plain M4' remeshing (`sheet_fit = false`), where the kink of
 /// the reinitialised distance on a filament's medial axis biased the
 /// interface nodes and filaments stopped thinning at about 3 h. With the
