@@ -6,7 +6,9 @@
 //! square/cube (node-centred, `n` nodes a side); the band is `BAND` cells.
 //! Writes each result as raw little-endian f64 to `$OUT_DIR/ls_<case>_<method>.bin`
 //! (default /tmp) so that the script can compare it with scikit-fmm's.
-//! `ONLY=METHOD` or `ONLY=CASE` (e.g. `fast_marching`, `128cube`) runs one.
+//! `ONLY=METHOD`, `ONLY=CASE` or `ONLY=CASE/METHOD` (e.g. `fast_marching`,
+//! `128cube`, `256sq/fast_marching`) runs those only;
+//! `REPS=K` times the best of `K` runs (default 5).
 use std::io::Write;
 use std::time::Instant;
 
@@ -34,6 +36,10 @@ fn input(n: usize, three: bool) -> Vec<f64> {
 fn main() {
     let out = std::env::var("OUT_DIR").unwrap_or_else(|_| "/tmp".into());
     let mut re = Reinitializer::new();
+    let reps: usize = std::env::var("REPS")
+        .ok()
+        .and_then(|r| r.parse().ok())
+        .unwrap_or(5);
     for (name, n, three) in [
         ("256sq", 256, false),
         ("1024sq", 1024, false),
@@ -42,23 +48,24 @@ fn main() {
         let h = 1.0 / (n - 1) as f64;
         let dims = [n, n, if three { n } else { 1 }];
         for method in [ReinitMethod::FastMarching, ReinitMethod::FastSweeping] {
-            if std::env::var("ONLY").is_ok_and(|o| o != method.name() && o != name) {
+            let both = format!("{name}/{}", method.name());
+            if std::env::var("ONLY").is_ok_and(|o| o != method.name() && o != name && o != both) {
                 continue;
             }
             let phi0 = input(n, three);
             let mut phi = phi0.clone();
-            // Warm-up (grows the scratch), then the best of 5.
+            // Warm-up (grows the scratch), then the best of `reps`.
             re.run(method, dims, h, BAND * h, &mut phi);
             let mut best = f64::INFINITY;
             let mut stats = None;
-            for _ in 0..5 {
+            for _ in 0..reps {
                 phi.copy_from_slice(&phi0);
                 let t = Instant::now();
                 stats = Some(re.run(method, dims, h, BAND * h, &mut phi));
                 best = best.min(t.elapsed().as_secs_f64());
             }
             println!(
-                "{name} {}: {:.4} s (best of 5), {:?}",
+                "{name} {}: {:.4} s (best of {reps}), {:?}",
                 method.name(),
                 best,
                 stats.unwrap()

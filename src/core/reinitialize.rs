@@ -12,16 +12,19 @@
 //! 2. **The rest of the band** solves `|grad T| = 1` with the first-order
 //!    upwind Godunov discretisation, outward from the interface nodes on
 //!    both sides at once (on `|T|`, the sign being kept from the input):
-//!    fast marching (a binary heap; stops at the band edge, so its cost is
-//!    `O(n_band log n_band)`) or fast sweeping (`2^d` Gauss-Seidel orderings,
-//!    repeated until nothing changes; `O(n_grid)` per sweep).
+//!    fast marching (a radix heap, which fast marching's monotone order
+//!    allows; stops at the band edge, so its cost is `O(n_band)` pushes and
+//!    pops) or fast sweeping (`2^d` Gauss-Seidel orderings, repeated until
+//!    nothing changes; `O(n_grid)` per sweep). The two sides of the
+//!    interface are independent once the interface nodes are frozen, and
+//!    run on two threads.
 //!
 //! Nodes beyond the band get `sign(phi) * band`. Grids are node-centred with
 //! x-fastest indexing (`i + nx (j + ny k)`, as in [`crate::core::grid`]); a
 //! 2D grid is a 3D one with `nz = 1`. The scratch (status, heap) lives in
 //! [`Reinitializer`] and is reused: nothing is allocated once it has grown.
-use std::cmp::Reverse;
-use std::collections::BinaryHeap;
+use std::sync::atomic::Ordering::Relaxed;
+use std::sync::atomic::{AtomicU64, AtomicU8};
 
 use rayon::prelude::*;
 
@@ -83,24 +86,85 @@ const FAR: u8 = 0;
 const TRIAL: u8 = 1;
 const KNOWN: u8 = 2;
 
-/// A heap entry: the bits of a distance `t >= 0` (which order as the
-/// numbers do) and the node; `Reverse` makes the max-heap pop the smallest.
-type Entry = Reverse<(u64, u32)>;
+/// A monotone priority queue (radix heap; Ahuja et al. 1990) on the bits
+/// of distances `t >= 0`, which order as the numbers do. Fast marching
+/// pops in nondecreasing order and never pushes below the last pop (the
+/// upwind update is at least its smallest accepted neighbour; a key that
+/// rounding puts below it is raised to it), so bucket `b` holds the keys
+/// whose highest bit differing from the last pop is bit `b - 1`. Cost:
+/// `O(1)` per push, amortised `O(log range)` per pop, against `O(log n)`
+/// sift moves through a binary heap for both.
+#[derive(Debug)]
+struct RadixHeap {
+    last: u64,
+    len: usize,
+    buckets: Vec<Vec<(u64, u32)>>,
+    /// The bucket being redistributed (keeps its capacity).
+    spill: Vec<(u64, u32)>,
+}
 
-#[inline]
-fn entry(t: f64, i: usize) -> Entry {
-    debug_assert!(t >= 0.0);
-    Reverse((t.to_bits(), i as u32))
+impl Default for RadixHeap {
+    fn default() -> Self {
+        RadixHeap {
+            last: 0,
+            len: 0,
+            buckets: (0..65).map(|_| Vec::new()).collect(),
+            spill: Vec::new(),
+        }
+    }
+}
+
+impl RadixHeap {
+    fn clear(&mut self) {
+        self.buckets.iter_mut().for_each(Vec::clear);
+        (self.last, self.len) = (0, 0);
+    }
+
+    #[inline]
+    fn bucket(last: u64, key: u64) -> usize {
+        (64 - (key ^ last).leading_zeros()) as usize
+    }
+
+    #[inline]
+    fn push(&mut self, t: f64, node: usize) {
+        debug_assert!(t >= 0.0);
+        let key = t.to_bits().max(self.last);
+        self.buckets[Self::bucket(self.last, key)].push((key, node as u32));
+        self.len += 1;
+    }
+
+    /// The smallest key, as a distance, and its node (ties in no
+    /// particular order).
+    #[inline]
+    fn pop(&mut self) -> Option<(f64, usize)> {
+        if self.len == 0 {
+            return None;
+        }
+        if self.buckets[0].is_empty() {
+            let b = (1..65).find(|&b| !self.buckets[b].is_empty())?;
+            std::mem::swap(&mut self.spill, &mut self.buckets[b]);
+            self.last = self.spill.iter().map(|e| e.0).min().unwrap_or(self.last);
+            for &(key, node) in &self.spill {
+                self.buckets[Self::bucket(self.last, key)].push((key, node));
+            }
+            self.spill.clear();
+        }
+        self.len -= 1;
+        self.buckets[0]
+            .pop()
+            .map(|(key, node)| (f64::from_bits(key), node as usize))
+    }
 }
 
 /// Reusable scratch for [`Reinitializer::run`].
 #[derive(Debug, Default)]
 pub struct Reinitializer {
-    /// |T| per node.
-    dist: Vec<f64>,
+    /// |T| per node, as `f64` bits.
+    dist: Vec<AtomicU64>,
     /// FAR / TRIAL / KNOWN per node.
-    status: Vec<u8>,
-    heap: BinaryHeap<Entry>,
+    status: Vec<AtomicU8>,
+    /// One queue per side of the interface (`phi > 0`, `phi < 0`).
+    heaps: [RadixHeap; 2],
     /// The frozen (interface and kept) nodes, seeds of the march.
     seeds: Vec<usize>,
 }
@@ -125,7 +189,7 @@ impl Shape {
         let r = i / self.n[0];
         [i % self.n[0], r % self.n[1], r / self.n[1]]
     }
-    /// [`Shape::neighbours`] of node `i` at coordinates `c` (no division).
+    /// The axis-`a` neighbours of node `i` at coordinates `c` (no division).
     #[inline]
     fn neighbours_at(&self, i: usize, c: [usize; 3], a: usize) -> [Option<usize>; 2] {
         let s = self.stride[a];
@@ -166,6 +230,179 @@ fn eikonal(mut a: [f64; 3], h: f64) -> f64 {
     (s + disc.max(0.0).sqrt()) / 3.0
 }
 
+/// The march's view of the grid, shared by the two sides.
+///
+/// The sides never touch each other's nodes: a node that is not frozen
+/// has no axis neighbour of the other sign or at zero (it would be an
+/// interface node), so the side of `phi > 0` reads and writes only nodes
+/// with `phi > 0` and frozen ones, which nobody writes; the same for
+/// `phi < 0`. The two sides therefore run on two threads with results
+/// independent of their timing; the atomics (relaxed, plain loads and
+/// stores on common hardware) only make the sharing expressible.
+#[derive(Clone, Copy)]
+struct Field<'a> {
+    shape: Shape,
+    h: f64,
+    band: f64,
+    phi: &'a [f64],
+    dist: &'a [AtomicU64],
+    status: &'a [AtomicU8],
+}
+
+impl Field<'_> {
+    #[inline]
+    fn dist(&self, i: usize) -> f64 {
+        f64::from_bits(self.dist[i].load(Relaxed))
+    }
+    #[inline]
+    fn set_dist(&self, i: usize, t: f64) {
+        self.dist[i].store(t.to_bits(), Relaxed);
+    }
+    #[inline]
+    fn status(&self, i: usize) -> u8 {
+        self.status[i].load(Relaxed)
+    }
+    #[inline]
+    fn set_status(&self, i: usize, s: u8) {
+        self.status[i].store(s, Relaxed);
+    }
+    #[inline]
+    fn on_side(&self, i: usize, positive: bool) -> bool {
+        let p = self.phi[i];
+        if positive {
+            p > 0.0
+        } else {
+            p < 0.0
+        }
+    }
+
+    /// Smallest accepted |T| along each axis around node `i` at
+    /// coordinates `c`.
+    #[inline]
+    fn upwind_at(&self, i: usize, c: [usize; 3], known_only: bool) -> [f64; 3] {
+        let mut a = [f64::INFINITY; 3];
+        for (ax, slot) in a.iter_mut().enumerate().take(self.shape.dims()) {
+            for j in self.shape.neighbours_at(i, c, ax).into_iter().flatten() {
+                if !known_only || self.status(j) == KNOWN {
+                    *slot = slot.min(self.dist(j));
+                }
+            }
+        }
+        a
+    }
+
+    /// Stage 2 by fast marching on one side. Cost: `O(n_side)` pushes and
+    /// pops of the radix heap, sequential (the heap order is inherently
+    /// serial; the two sides run in parallel); two divisions per accepted
+    /// node, its neighbours' coordinates follow from its own.
+    fn march(&self, heap: &mut RadixHeap, seeds: &[usize], positive: bool) {
+        heap.clear();
+        let dims = self.shape.dims();
+        for &i in seeds {
+            if self.on_side(i, positive) {
+                self.push_neighbours(heap, i, self.shape.coords(i), dims, true);
+            }
+        }
+        while let Some((t, i)) = heap.pop() {
+            if self.status(i) == KNOWN {
+                continue; // stale entry
+            }
+            // The node's best value (up to a key raised to the last pop):
+            // no other entry of it is smaller than the one popped.
+            self.set_status(i, KNOWN);
+            if t > self.band {
+                break;
+            }
+            self.push_neighbours(heap, i, self.shape.coords(i), dims, false);
+        }
+    }
+
+    /// Updates the unaccepted axis neighbours of node `i` (coordinates `c`)
+    /// from the accepted nodes and pushes those that improve (`seeding`:
+    /// the FAR ones only, as the trial set's first members).
+    #[inline]
+    fn push_neighbours(
+        &self,
+        heap: &mut RadixHeap,
+        i: usize,
+        c: [usize; 3],
+        dims: usize,
+        seeding: bool,
+    ) {
+        for a in 0..dims {
+            let s = self.shape.stride[a];
+            for (j, ok, delta) in [
+                (i.wrapping_sub(s), c[a] > 0, usize::MAX),
+                (i + s, c[a] + 1 < self.shape.n[a], 1),
+            ] {
+                if !ok {
+                    continue;
+                }
+                let st = self.status(j);
+                if st == KNOWN || (seeding && st != FAR) {
+                    continue;
+                }
+                let mut cj = c;
+                cj[a] = c[a].wrapping_add(delta);
+                let tj = eikonal(self.upwind_at(j, cj, true), self.h);
+                // A FAR node's distance is not set.
+                if st == FAR || tj < self.dist(j) {
+                    self.set_dist(j, tj);
+                    self.set_status(j, TRIAL);
+                    heap.push(tj, j);
+                }
+            }
+        }
+    }
+
+    /// Stage 2 by fast sweeping on one side: `2^d` orderings per round
+    /// until a round changes nothing by more than `1e-12 h`; returns the
+    /// sweeps done. Cost: `O(n_grid)` per sweep, sequential (Gauss-Seidel;
+    /// the two sides run in parallel); nodes of the other side, and nodes
+    /// whose neighbours are all beyond the band, are skipped after one
+    /// comparison.
+    fn sweep(&self, positive: bool) -> usize {
+        let [nx, ny, nz] = self.shape.n;
+        let orderings = 1usize << self.shape.dims();
+        let mut sweeps = 0;
+        for _round in 0..8 {
+            let mut changed = false;
+            for o in 0..orderings {
+                sweeps += 1;
+                let (fx, fy, fz) = (o & 1 != 0, o & 2 != 0, o & 4 != 0);
+                for kk in 0..nz {
+                    let k = if fz { nz - 1 - kk } else { kk };
+                    for jj in 0..ny {
+                        let j = if fy { ny - 1 - jj } else { jj };
+                        let row = nx * (j + ny * k);
+                        for ii in 0..nx {
+                            let x = if fx { nx - 1 - ii } else { ii };
+                            let i = row + x;
+                            if !self.on_side(i, positive) || self.status(i) == KNOWN {
+                                continue;
+                            }
+                            let a = self.upwind_at(i, [x, j, k], false);
+                            if a[0].min(a[1]).min(a[2]) >= self.band {
+                                continue;
+                            }
+                            let t = eikonal(a, self.h);
+                            if t < self.dist(i) - 1e-12 * self.h {
+                                self.set_dist(i, t);
+                                self.set_status(i, TRIAL);
+                                changed = true;
+                            }
+                        }
+                    }
+                }
+            }
+            if !changed {
+                break;
+            }
+        }
+        sweeps
+    }
+}
+
 impl Reinitializer {
     /// Empty scratch.
     pub fn new() -> Self {
@@ -203,8 +440,8 @@ impl Reinitializer {
             len <= u32::MAX as usize,
             "grid of {len} nodes: at most 2^32 - 1"
         );
-        self.dist.resize(len, 0.0);
-        self.status.resize(len, FAR);
+        self.dist.resize_with(len, || AtomicU64::new(0));
+        self.status.resize_with(len, || AtomicU8::new(FAR));
         let keep = match init {
             InterfaceInit::Keep { tube } => Some(tube),
             _ => None,
@@ -215,17 +452,46 @@ impl Reinitializer {
             interface,
             ..Default::default()
         };
+        let field = Field {
+            shape,
+            h,
+            band,
+            phi,
+            dist: &self.dist[..len],
+            status: &self.status[..len],
+        };
+        let seeds = &self.seeds;
+        let [pos, neg] = &mut self.heaps;
         match method {
-            ReinitMethod::FastMarching => self.march(shape, h, band),
-            ReinitMethod::FastSweeping => stats.sweeps = self.sweep(shape, h, band),
+            ReinitMethod::FastMarching => {
+                rayon::join(
+                    || field.march(pos, seeds, true),
+                    || field.march(neg, seeds, false),
+                );
+            }
+            ReinitMethod::FastSweeping => {
+                // Sweeping reads every neighbour's distance.
+                field
+                    .dist
+                    .par_iter()
+                    .zip(field.status.par_iter())
+                    .filter(|(_, s)| s.load(Relaxed) == FAR)
+                    .for_each(|(d, _)| d.store(f64::INFINITY.to_bits(), Relaxed));
+                let (a, b) = rayon::join(|| field.sweep(true), || field.sweep(false));
+                stats.sweeps = a.max(b);
+            }
         }
         // Write back with the input's sign, clamped at the band; parallel.
         // Cost: one pass over the grid.
-        let dist = &self.dist;
+        let (dist, status) = (&self.dist[..len], &self.status[..len]);
         stats.band = phi
             .par_iter_mut()
-            .zip(dist.par_iter())
-            .map(|(p, &d)| {
+            .zip(dist.par_iter().zip(status.par_iter()))
+            .map(|(p, (d, s))| {
+                let d = match s.load(Relaxed) {
+                    FAR => f64::INFINITY,
+                    _ => f64::from_bits(d.load(Relaxed)),
+                };
                 let inside = d < band;
                 let d = d.min(band);
                 *p = if *p < 0.0 { -d } else { d };
@@ -235,10 +501,10 @@ impl Reinitializer {
         stats
     }
 
-    /// Stage 1: interface distances from the axis crossings, FAR elsewhere;
-    /// collects the frozen nodes in `seeds`. Parallel over grid rows. Cost:
-    /// `2 d` neighbour reads per node, the crossings only where the sign
-    /// changes.
+    /// Stage 1: interface distances from the axis crossings, FAR elsewhere
+    /// (their distance left unset); collects the frozen nodes in `seeds`.
+    /// Parallel over grid rows. Cost: `2 d` neighbour reads and products
+    /// per node, the crossings only where the sign changes.
     fn initialise(
         &mut self,
         shape: Shape,
@@ -249,23 +515,48 @@ impl Reinitializer {
     ) -> usize {
         let dims = shape.dims();
         let nx = shape.n[0];
-        self.dist
-            .par_chunks_mut(nx)
-            .zip(self.status.par_chunks_mut(nx))
+        let len = phi.len();
+        let [_, sy, sz] = shape.stride;
+        // Below this |phi| a node is kept (0: none).
+        let tube = keep.unwrap_or(0.0);
+        self.dist[..len]
+            .par_chunks(nx)
+            .zip(self.status[..len].par_chunks(nx))
             .enumerate()
             .for_each(|(row, (dist, status))| {
                 let c0 = [0, row % shape.n[1], row / shape.n[1]];
-                for (x, (d, s)) in dist.iter_mut().zip(status.iter_mut()).enumerate() {
+                // Whether the row's nodes have all their axis neighbours
+                // off the row in the grid.
+                let inner = c0[1] > 0
+                    && c0[1] + 1 < shape.n[1]
+                    && (dims == 2 || (c0[2] > 0 && c0[2] + 1 < shape.n[2]));
+                for (x, (d, s)) in dist.iter().zip(status.iter()).enumerate() {
                     let i = row * nx + x;
                     let c = [x, c0[1], c0[2]];
                     let p = phi[i];
-                    (*d, *s) = (f64::INFINITY, FAR);
+                    // Fast path: every neighbour strictly of p's sign and
+                    // p not kept.
+                    if inner && x > 0 && x + 1 < nx {
+                        let mut m = (p * phi[i - 1]).min(p * phi[i + 1]);
+                        m = m.min(p * phi[i - sy]).min(p * phi[i + sy]);
+                        if dims == 3 {
+                            m = m.min(p * phi[i - sz]).min(p * phi[i + sz]);
+                        }
+                        if m > 0.0 && p.abs() >= tube {
+                            s.store(FAR, Relaxed);
+                            continue;
+                        }
+                    }
+                    let set = |v: f64, st: u8| {
+                        d.store(v.to_bits(), Relaxed);
+                        s.store(st, Relaxed);
+                    };
                     if p == 0.0 {
-                        (*d, *s) = (0.0, KNOWN);
+                        set(0.0, KNOWN);
                         continue;
                     }
                     if keep.is_some_and(|tube| p.abs() < tube) {
-                        (*d, *s) = (p.abs(), KNOWN);
+                        set(p.abs(), KNOWN);
                         continue;
                     }
                     let mut inv2 = 0.0;
@@ -283,6 +574,7 @@ impl Reinitializer {
                         }
                     }
                     if inv2 == 0.0 {
+                        s.store(FAR, Relaxed);
                         continue;
                     }
                     let dist = if keep.is_some() {
@@ -307,141 +599,17 @@ impl Reinitializer {
                     } else {
                         1.0 / inv2.sqrt()
                     };
-                    (*d, *s) = (dist, KNOWN);
+                    set(dist, KNOWN);
                 }
             });
         self.seeds.clear();
-        let status = &self.status;
+        let status = &self.status[..len];
         self.seeds.par_extend(
-            (0..status.len())
+            (0..len)
                 .into_par_iter()
-                .filter(|&i| status[i] == KNOWN),
+                .filter(|&i| status[i].load(Relaxed) == KNOWN),
         );
         self.seeds.len()
-    }
-
-    /// Smallest accepted |T| along each axis around node `i` at
-    /// coordinates `c`.
-    #[inline]
-    fn upwind_at(&self, shape: Shape, i: usize, c: [usize; 3], known_only: bool) -> [f64; 3] {
-        let mut a = [f64::INFINITY; 3];
-        for (ax, slot) in a.iter_mut().enumerate().take(shape.dims()) {
-            for j in shape.neighbours_at(i, c, ax).into_iter().flatten() {
-                if !known_only || self.status[j] == KNOWN {
-                    *slot = slot.min(self.dist[j]);
-                }
-            }
-        }
-        a
-    }
-
-    /// Stage 2 by fast marching. Cost: `O(n_band log n_band)`, sequential
-    /// (the heap order is inherently serial); two divisions per accepted
-    /// node, its neighbours' coordinates follow from its own.
-    fn march(&mut self, shape: Shape, h: f64, band: f64) {
-        self.heap.clear();
-        let dims = shape.dims();
-        let seeds = std::mem::take(&mut self.seeds);
-        for &i in &seeds {
-            let c = shape.coords(i);
-            self.push_neighbours(shape, h, i, c, dims, true);
-        }
-        self.seeds = seeds;
-        while let Some(Reverse((bits, i))) = self.heap.pop() {
-            let (t, i) = (f64::from_bits(bits), i as usize);
-            if self.status[i] == KNOWN || t > self.dist[i] {
-                continue; // stale entry
-            }
-            self.status[i] = KNOWN;
-            if t > band {
-                break;
-            }
-            let c = shape.coords(i);
-            self.push_neighbours(shape, h, i, c, dims, false);
-        }
-    }
-
-    /// Updates the unaccepted axis neighbours of node `i` (coordinates `c`)
-    /// from the accepted nodes and pushes those that improve (`seeding`:
-    /// the FAR ones only, as the trial set's first members).
-    #[inline]
-    fn push_neighbours(
-        &mut self,
-        shape: Shape,
-        h: f64,
-        i: usize,
-        c: [usize; 3],
-        dims: usize,
-        seeding: bool,
-    ) {
-        for a in 0..dims {
-            let s = shape.stride[a];
-            for (j, ok, delta) in [
-                (i.wrapping_sub(s), c[a] > 0, usize::MAX),
-                (i + s, c[a] + 1 < shape.n[a], 1),
-            ] {
-                if !ok {
-                    continue;
-                }
-                let st = self.status[j];
-                if st == KNOWN || (seeding && st != FAR) {
-                    continue;
-                }
-                let mut cj = c;
-                cj[a] = c[a].wrapping_add(delta);
-                let tj = eikonal(self.upwind_at(shape, j, cj, true), h);
-                if tj < self.dist[j] {
-                    self.dist[j] = tj;
-                    self.status[j] = TRIAL;
-                    self.heap.push(entry(tj, j));
-                }
-            }
-        }
-    }
-
-    /// Stage 2 by fast sweeping: `2^d` orderings per round until a round
-    /// changes nothing by more than `1e-12 h`. Cost: `O(n_grid)` per sweep,
-    /// sequential (Gauss-Seidel); nodes whose neighbours are all beyond the
-    /// band are skipped after one comparison.
-    fn sweep(&mut self, shape: Shape, h: f64, band: f64) -> usize {
-        let dims = shape.dims();
-        let [nx, ny, nz] = shape.n;
-        let orderings = 1usize << dims;
-        let mut sweeps = 0;
-        for _round in 0..8 {
-            let mut changed = false;
-            for o in 0..orderings {
-                sweeps += 1;
-                let (fx, fy, fz) = (o & 1 != 0, o & 2 != 0, o & 4 != 0);
-                for kk in 0..nz {
-                    let k = if fz { nz - 1 - kk } else { kk };
-                    for jj in 0..ny {
-                        let j = if fy { ny - 1 - jj } else { jj };
-                        let row = nx * (j + ny * k);
-                        for ii in 0..nx {
-                            let x = if fx { nx - 1 - ii } else { ii };
-                            let i = row + x;
-                            if self.status[i] == KNOWN {
-                                continue;
-                            }
-                            let a = self.upwind_at(shape, i, [x, j, k], false);
-                            if a[0].min(a[1]).min(a[2]) >= band {
-                                continue;
-                            }
-                            let t = eikonal(a, h);
-                            if t < self.dist[i] - 1e-12 * h {
-                                self.dist[i] = t;
-                                changed = true;
-                            }
-                        }
-                    }
-                }
-            }
-            if !changed {
-                break;
-            }
-        }
-        sweeps
     }
 }
 
