@@ -239,7 +239,11 @@ pub fn accuracy(quick: bool) -> Vec<Sweep> {
     } else {
         &[0.2, 0.1, 0.05, 0.025, 0.0125, 0.00625]
     };
-    for (delta, order) in [("smereka", (1.5, 2.6)), ("cosine", (0.8, 2.6))] {
+    for (delta, order) in [
+        ("geometric", (1.7, 2.6)),
+        ("smereka", (1.5, 2.6)),
+        ("cosine", (0.8, 2.6)),
+    ] {
         out.push(Sweep {
             case: "ellipse_arc_length",
             solver: "levelset2d",

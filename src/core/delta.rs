@@ -10,6 +10,13 @@
 //!   geometric one: the exact measure of `{L < 0}` of the piecewise-linear
 //!   interpolant `L` on a simplex split of the cells (2 triangles per square,
 //!   6 Kuhn tetrahedra per cube; Min & Gibou 2007), second order.
+//! - [`DeltaKind::Geometric`]: the geometric delta of Min & Gibou (2007):
+//!   the measure of `{L = 0}` of the same piecewise-linear interpolant on
+//!   the same simplices (a segment per cut triangle, a triangle or planar
+//!   quadrilateral per cut tetrahedron), with the cut-simplex Heaviside.
+//!   Second order for any smooth `phi`, distance or not: the crossings on
+//!   the simplex edges are `O(h^2)` off the curve, and the polygon's length
+//!   differs from the curve's by `O(kappa^2 h^2)`.
 //! - [`DeltaKind::Cosine`]: the smooth cosine kernel of width `eps = m h`,
 //!   `delta_eps(phi) = (1 + cos(pi phi / eps)) / (2 eps)` for `|phi| < eps`,
 //!   times `|grad phi|`, and `H_eps(phi) = (1 + phi/eps + sin(pi phi/eps)/pi)/2`.
@@ -26,6 +33,8 @@ use rayon::prelude::*;
 pub enum DeltaKind {
     /// Smereka's discrete delta with the geometric (cut-simplex) Heaviside.
     Smereka,
+    /// Min & Gibou's geometric delta (cut simplices) and Heaviside.
+    Geometric,
     /// Smooth cosine kernel of half-width `eps = width * h`.
     Cosine {
         /// Half-width in units of `h`.
@@ -38,6 +47,7 @@ impl DeltaKind {
     pub fn name(self) -> &'static str {
         match self {
             DeltaKind::Smereka => "smereka",
+            DeltaKind::Geometric => "geometric",
             DeltaKind::Cosine { .. } => "cosine",
         }
     }
@@ -69,9 +79,14 @@ fn interior(n: [usize; 3], i: usize) -> bool {
 }
 
 /// Interface measure `sum_i delta_i h^d`: the length of `{phi = 0}` in 2D,
-/// its area in 3D. Cost: `2 d` neighbour reads per node, parallel.
+/// its area in 3D. Cost: `2 d` neighbour reads per node (geometric: the
+/// cut simplices of each cut cell, see [`cut_simplex_sum`]), parallel.
 pub fn interface_measure(kind: DeltaKind, n: [usize; 3], h: f64, phi: &[f64]) -> f64 {
     assert_eq!(phi.len(), n[0] * n[1] * n[2]);
+    if kind == DeltaKind::Geometric {
+        return cut_simplex_sum(n, phi, |_| 0.0, zero_set_measure_2d, zero_set_measure_3d)
+            * h.powi(dims(n) as i32 - 1);
+    }
     let d = dims(n);
     let s = strides(n);
     let cell = h.powi(d as i32);
@@ -100,6 +115,7 @@ pub fn interface_measure(kind: DeltaKind, n: [usize; 3], h: f64, phi: &[f64]) ->
                     }
                     delta
                 }
+                DeltaKind::Geometric => unreachable!("summed over simplices"),
                 DeltaKind::Cosine { width } => {
                     let eps = width * h;
                     if p.abs() >= eps {
@@ -195,58 +211,170 @@ pub fn enclosed_measure(kind: DeltaKind, n: [usize; 3], h: f64, phi: &[f64]) -> 
                 .sum();
             sum * cell
         }
-        DeltaKind::Smereka => {
+        DeltaKind::Smereka | DeltaKind::Geometric => {
             let gap = 1e-9 * h;
-            let cells = (n[0] - 1) * (n[1] - 1) * if d == 3 { n[2] - 1 } else { 1 };
-            let (cx, cy) = (n[0] - 1, n[1] - 1);
-            let sum: f64 = (0..cells)
-                .into_par_iter()
-                .map(|c| {
-                    let (i, j, k) = (c % cx, (c / cx) % cy, c / (cx * cy));
-                    let base = i + s[1] * j + s[2] * k;
-                    if d == 2 {
-                        let v00 = phi[base];
-                        let v10 = phi[base + 1];
-                        let v01 = phi[base + s[1]];
-                        let v11 = phi[base + 1 + s[1]];
-                        if v00.min(v10).min(v01).min(v11) >= 0.0 {
-                            return 0.0;
-                        }
-                        if v00.max(v10).max(v01).max(v11) < 0.0 {
-                            return 1.0;
-                        }
-                        0.5 * (simplex_negative_fraction([v00, v10, v11], gap)
-                            + simplex_negative_fraction([v00, v01, v11], gap))
-                    } else {
-                        let mut v = [0.0; 8];
-                        for (b, vb) in v.iter_mut().enumerate() {
-                            *vb = phi[base + (b & 1) + s[1] * ((b >> 1) & 1) + s[2] * (b >> 2)];
-                        }
-                        let (lo, hi) = v
-                            .iter()
-                            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, u), &x| {
-                                (l.min(x), u.max(x))
-                            });
-                        if lo >= 0.0 {
-                            return 0.0;
-                        }
-                        if hi < 0.0 {
-                            return 1.0;
-                        }
-                        // Kuhn split: paths 0 -> 7 along the axes in each order.
-                        const PATHS: [[usize; 2]; 6] =
-                            [[1, 3], [1, 5], [2, 3], [2, 6], [4, 5], [4, 6]];
-                        PATHS
-                            .iter()
-                            .map(|p| simplex_negative_fraction([v[0], v[p[0]], v[p[1]], v[7]], gap))
-                            .sum::<f64>()
-                            / 6.0
-                    }
-                })
-                .sum();
-            sum * cell
+            let inside = |v: f64| if v < 0.0 { 1.0 } else { 0.0 };
+            cut_simplex_sum(
+                n,
+                phi,
+                inside,
+                |v| {
+                    0.5 * (simplex_negative_fraction(v[0], gap)
+                        + simplex_negative_fraction(v[1], gap))
+                },
+                |v| {
+                    v.iter()
+                        .map(|&t| simplex_negative_fraction(t, gap))
+                        .sum::<f64>()
+                        / 6.0
+                },
+            ) * cell
         }
     }
+}
+
+/// The simplex split of a cell: 2D, the triangles (v00, v10, v11) and
+/// (v00, v01, v11); 3D, the 6 Kuhn tetrahedra along the paths 0 -> 7 by
+/// the axes in each order (vertex `b` at offset `(b & 1, b >> 1 & 1, b >> 2)`).
+const KUHN_PATHS: [[usize; 2]; 6] = [[1, 3], [1, 5], [2, 3], [2, 6], [4, 5], [4, 6]];
+
+/// A sum over the cells of the grid: an uncut cell (all vertex values
+/// `>= 0`, or all `< 0`) adds `uncut(its first vertex value)`, a cut one
+/// `tri(the vertex values of its two triangles)` in 2D or `tet(those of its
+/// 6 tetrahedra)` in 3D. Parallel over cells; allocates nothing.
+fn cut_simplex_sum(
+    n: [usize; 3],
+    phi: &[f64],
+    uncut: impl Fn(f64) -> f64 + Sync,
+    tri: impl Fn([[f64; 3]; 2]) -> f64 + Sync,
+    tet: impl Fn([[f64; 4]; 6]) -> f64 + Sync,
+) -> f64 {
+    let d = dims(n);
+    let s = strides(n);
+    let cells = (n[0] - 1) * (n[1] - 1) * if d == 3 { n[2] - 1 } else { 1 };
+    let (cx, cy) = (n[0] - 1, n[1] - 1);
+    (0..cells)
+        .into_par_iter()
+        .map(|c| {
+            let (i, j, k) = (c % cx, (c / cx) % cy, c / (cx * cy));
+            let base = i + s[1] * j + s[2] * k;
+            if d == 2 {
+                let v00 = phi[base];
+                let v10 = phi[base + 1];
+                let v01 = phi[base + s[1]];
+                let v11 = phi[base + 1 + s[1]];
+                if v00.min(v10).min(v01).min(v11) >= 0.0 || v00.max(v10).max(v01).max(v11) < 0.0 {
+                    return uncut(v00);
+                }
+                tri([[v00, v10, v11], [v00, v01, v11]])
+            } else {
+                let mut v = [0.0; 8];
+                for (b, vb) in v.iter_mut().enumerate() {
+                    *vb = phi[base + (b & 1) + s[1] * ((b >> 1) & 1) + s[2] * (b >> 2)];
+                }
+                let (lo, hi) = v
+                    .iter()
+                    .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, u), &x| {
+                        (l.min(x), u.max(x))
+                    });
+                if lo >= 0.0 || hi < 0.0 {
+                    return uncut(v[0]);
+                }
+                tet(KUHN_PATHS.map(|p| [v[0], v[p[0]], v[p[1]], v[7]]))
+            }
+        })
+        .sum()
+}
+
+/// Unit-square vertex positions of the two triangles of [`cut_simplex_sum`].
+const TRIANGLES: [[[f64; 2]; 3]; 2] = [
+    [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]],
+    [[0.0, 0.0], [0.0, 1.0], [1.0, 1.0]],
+];
+
+/// Where the linear interpolant crosses zero on the edge from `(xa, va)`
+/// to `(xb, vb)` (values of opposite sign, `v >= 0` counting as positive).
+#[inline]
+fn crossing<const D: usize>(xa: [f64; D], va: f64, xb: [f64; D], vb: f64) -> [f64; D] {
+    let t = va / (va - vb);
+    std::array::from_fn(|k| xa[k] + t * (xb[k] - xa[k]))
+}
+
+/// Length, in units of `h`, of the zero set of the linear interpolants on
+/// the two triangles of a cut square: a segment between the two crossed
+/// edges of each cut triangle (`v >= 0` counts as positive, so the
+/// segments close up into the boundary of `{L < 0}`). Cost: 3 edge tests
+/// and up to 2 crossings per triangle.
+fn zero_set_measure_2d(v: [[f64; 3]; 2]) -> f64 {
+    let mut total = 0.0;
+    for (vals, xs) in v.iter().zip(&TRIANGLES) {
+        let mut pts = [[0.0; 2]; 2];
+        let mut m = 0;
+        for (a, b) in [(0, 1), (1, 2), (2, 0)] {
+            if (vals[a] < 0.0) != (vals[b] < 0.0) && m < 2 {
+                pts[m] = crossing(xs[a], vals[a], xs[b], vals[b]);
+                m += 1;
+            }
+        }
+        if m == 2 {
+            total += (pts[0][0] - pts[1][0]).hypot(pts[0][1] - pts[1][1]);
+        }
+    }
+    total
+}
+
+/// Area, in units of `h^2`, of the zero set of the linear interpolants on
+/// the 6 Kuhn tetrahedra of a cut cube: a triangle where one vertex is on
+/// its own side, a planar quadrilateral where two are (half the cross
+/// product of its diagonals). Cost: 6 edge tests and up to 4 crossings per
+/// tetrahedron.
+fn zero_set_measure_3d(v: [[f64; 4]; 6]) -> f64 {
+    let corner = |b: usize| [(b & 1) as f64, ((b >> 1) & 1) as f64, (b >> 2) as f64];
+    let cross = |a: [f64; 3], b: [f64; 3]| {
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
+    };
+    let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+    let norm = |a: [f64; 3]| (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
+    let mut total = 0.0;
+    for (vals, path) in v.iter().zip(&KUHN_PATHS) {
+        let xs = [corner(0), corner(path[0]), corner(path[1]), corner(7)];
+        let neg: [bool; 4] = vals.map(|x| x < 0.0);
+        let count = neg.iter().filter(|&&b| b).count();
+        if count == 0 || count == 4 {
+            continue;
+        }
+        if count == 1 || count == 3 {
+            // The lone vertex and the crossings on its three edges.
+            let lone = (0..4).find(|&k| neg[k] == (count == 1)).unwrap_or(0);
+            let mut p = [[0.0; 3]; 3];
+            for (m, k) in (0..4).filter(|&k| k != lone).enumerate() {
+                p[m] = crossing(xs[lone], vals[lone], xs[k], vals[k]);
+            }
+            total += 0.5 * norm(cross(sub(p[1], p[0]), sub(p[2], p[0])));
+        } else {
+            // Two against two: the crossings on a-c, a-d, b-d, b-c in turn.
+            let mut side = [0; 4];
+            let (mut i, mut j) = (0, 2);
+            for (k, &is_neg) in neg.iter().enumerate() {
+                if is_neg {
+                    side[i] = k;
+                    i += 1;
+                } else {
+                    side[j] = k;
+                    j += 1;
+                }
+            }
+            let [a, b, c, d] = side;
+            let q = |x: usize, y: usize| crossing(xs[x], vals[x], xs[y], vals[y]);
+            let (p0, p1, p2, p3) = (q(a, c), q(a, d), q(b, d), q(b, c));
+            total += 0.5 * norm(cross(sub(p2, p0), sub(p3, p1)));
+        }
+    }
+    total
 }
 
 #[cfg(test)]
@@ -308,24 +436,25 @@ mod tests {
             (0.00625, 2e-5, 3.04e-5),
         ];
         let mut report = String::new();
-        let mut smereka_ok = true;
+        let mut ok = true;
         for &(h, renorm, smereka) in &table {
             let samples = if h < 0.01 { 4 } else { 16 };
             let es = arc_length_error(DeltaKind::Smereka, h, samples, 7);
             let ec = arc_length_error(DeltaKind::Cosine { width: 2.0 }, h, samples, 7);
+            let eg = arc_length_error(DeltaKind::Geometric, h, samples, 7);
             report += &format!(
-                "h {h}: smereka {es:.3e} cosine(2h) {ec:.3e} (notes {renorm:.2e} / {smereka:.2e}); "
+                "h {h}: smereka {es:.3e} cosine(2h) {ec:.3e} geometric {eg:.3e} \
+                 (notes {renorm:.2e} / {smereka:.2e}); "
             );
             // Our Smereka reproduces the notes' column (sampling spread
-            // included); the better of the two kernels meets the smaller of
-            // the notes' two errors for 0.0125 <= h <= 0.05 (not at 0.00625:
-            // measured 3.1e-5 against 2e-5).
-            smereka_ok &= es <= 1.5 * smereka;
-            if (0.0125..=0.05).contains(&h) {
-                smereka_ok &= es.min(ec) <= renorm.min(smereka);
+            // included); the geometric delta meets the smaller of the
+            // notes' two errors at every h <= 0.05.
+            ok &= es <= 1.5 * smereka;
+            if h <= 0.05 {
+                ok &= eg <= renorm.min(smereka);
             }
         }
-        assert!(smereka_ok, "{report}");
+        assert!(ok, "{report}");
         eprintln!("{report}");
     }
 
@@ -376,6 +505,65 @@ mod tests {
         assert!(
             ((v - ve) / ve).abs() < 5e-3 && ((s - se) / se).abs() < 5e-3,
             "sphere volume {v} vs {ve}, area {s} vs {se}"
+        );
+    }
+
+    #[test]
+    fn geometric_delta_is_exact_for_planes_and_second_order_on_spheres() {
+        // A plane cutting the unit cube's grid: the zero set of the
+        // interpolant is the plane itself, whose section of the cube
+        // (normal (1, 1, 1)/sqrt 3 through the centre) is the regular
+        // hexagon of side sqrt(2)/2: area 3 sqrt(3)/4. In 2D, the line
+        // x + 2y = 1.3 crosses the unit square from (0, 0.65) to (1, 0.15).
+        let n = 17;
+        let h = 1.0 / 16.0;
+        let node = |k: usize| {
+            [
+                (k % n) as f64 * h,
+                ((k / n) % n) as f64 * h,
+                (k / (n * n)) as f64 * h,
+            ]
+        };
+        let plane: Vec<f64> = (0..n * n * n)
+            .map(|k| {
+                let x = node(k);
+                (x[0] + x[1] + x[2] - 1.5) / 3f64.sqrt()
+            })
+            .collect();
+        let hex = interface_measure(DeltaKind::Geometric, [n, n, n], h, &plane);
+        let exact = 3.0 * 3f64.sqrt() / 4.0;
+        assert!((hex - exact).abs() < 1e-12, "hexagon {hex} vs {exact}");
+        let line: Vec<f64> = (0..n * n)
+            .map(|k| node(k)[0] + 2.0 * node(k)[1] - 1.3)
+            .collect();
+        let seg = interface_measure(DeltaKind::Geometric, [n, n, 1], h, &line);
+        let exact = 1f64.hypot(0.5);
+        assert!((seg - exact).abs() < 1e-12, "segment {seg} vs {exact}");
+        // Sphere of radius 0.3 off the grid's centre, given as a
+        // non-distance: area error and its order.
+        let mut errs = Vec::new();
+        for n in [21usize, 41, 81] {
+            let h = 1.0 / (n - 1) as f64;
+            let phi: Vec<f64> = (0..n * n * n)
+                .map(|k| {
+                    let (x, y, z) = (
+                        (k % n) as f64 * h - 0.5,
+                        ((k / n) % n) as f64 * h - 0.49,
+                        (k / (n * n)) as f64 * h - 0.51,
+                    );
+                    (x * x + y * y + z * z - 0.09) * (1.0 + x)
+                })
+                .collect();
+            let s = interface_measure(DeltaKind::Geometric, [n, n, n], h, &phi);
+            errs.push(((s - 0.36 * PI) / (0.36 * PI)).abs());
+        }
+        let order = (errs[1] / errs[2]).log2();
+        eprintln!(
+            "geometric sphere area errors at h = 1/20, 1/40, 1/80: {errs:?}, order {order:.2}"
+        );
+        assert!(
+            order > 1.7 && errs[2] < 1e-3,
+            "sphere area errors {errs:?}, order {order:.2}"
         );
     }
 }

@@ -342,17 +342,21 @@ impl LevelSetConfig {
             },
         };
         let delta = match m
-            .choice("delta", "smereka", &["smereka", "cosine"])
+            .choice("delta", "geometric", &["geometric", "smereka", "cosine"])
             .as_str()
         {
             "cosine" => DeltaKind::Cosine {
                 width: m.f64("delta_width", 1.5, Bound::Within(0.5, 10.0)),
             },
-            _ => {
+            other => {
                 if m.has("delta_width") {
                     m.error("delta_width", "only used with delta = \"cosine\"");
                 }
-                DeltaKind::Smereka
+                if other == "smereka" {
+                    DeltaKind::Smereka
+                } else {
+                    DeltaKind::Geometric
+                }
             }
         };
         let curvature_cfl = m.f64(

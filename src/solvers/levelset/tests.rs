@@ -49,7 +49,9 @@ fn static_ellipse_interface_integrals() {
         "ellipse h = 0.025: length error {el:.2e}, area error {ea:.2e}, shape error {shape:.4} h"
     );
     assert!(
-        el < 1e-3 && ea < 1e-3 && shape < 0.02,
+        // The geometric delta (the default): the notes' smaller error at
+        // this h is 2.7e-4.
+        el < 1e-4 && ea < 1e-3 && shape < 0.02,
         "after reinitialisation: length error {el:.2e}, area error {ea:.2e}, shape error {shape:.4} h"
     );
 }
