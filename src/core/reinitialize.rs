@@ -98,6 +98,8 @@ const KNOWN: u8 = 2;
 struct RadixHeap {
     last: u64,
     len: usize,
+    /// Bit `b - 1` set when bucket `b >= 1` is not empty.
+    occupied: u64,
     buckets: Vec<Vec<(u64, u32)>>,
     /// The bucket being redistributed (keeps its capacity).
     spill: Vec<(u64, u32)>,
@@ -108,6 +110,7 @@ impl Default for RadixHeap {
         RadixHeap {
             last: 0,
             len: 0,
+            occupied: 0,
             buckets: (0..65).map(|_| Vec::new()).collect(),
             spill: Vec::new(),
         }
@@ -117,7 +120,7 @@ impl Default for RadixHeap {
 impl RadixHeap {
     fn clear(&mut self) {
         self.buckets.iter_mut().for_each(Vec::clear);
-        (self.last, self.len) = (0, 0);
+        (self.last, self.len, self.occupied) = (0, 0, 0);
     }
 
     #[inline]
@@ -129,8 +132,17 @@ impl RadixHeap {
     fn push(&mut self, t: f64, node: usize) {
         debug_assert!(t >= 0.0);
         let key = t.to_bits().max(self.last);
-        self.buckets[Self::bucket(self.last, key)].push((key, node as u32));
+        self.put(key, node as u32);
         self.len += 1;
+    }
+
+    #[inline]
+    fn put(&mut self, key: u64, node: u32) {
+        let b = Self::bucket(self.last, key);
+        self.buckets[b].push((key, node));
+        if b > 0 {
+            self.occupied |= 1 << (b - 1);
+        }
     }
 
     /// The smallest key, as a distance, and its node (ties in no
@@ -141,12 +153,18 @@ impl RadixHeap {
             return None;
         }
         if self.buckets[0].is_empty() {
-            let b = (1..65).find(|&b| !self.buckets[b].is_empty())?;
+            if self.occupied == 0 {
+                return None;
+            }
+            let b = self.occupied.trailing_zeros() as usize + 1;
+            self.occupied &= !(1 << (b - 1));
             std::mem::swap(&mut self.spill, &mut self.buckets[b]);
             self.last = self.spill.iter().map(|e| e.0).min().unwrap_or(self.last);
-            for &(key, node) in &self.spill {
-                self.buckets[Self::bucket(self.last, key)].push((key, node));
+            let spill = std::mem::take(&mut self.spill);
+            for &(key, node) in &spill {
+                self.put(key, node);
             }
+            self.spill = spill;
             self.spill.clear();
         }
         self.len -= 1;
@@ -167,6 +185,8 @@ pub struct Reinitializer {
     heaps: [RadixHeap; 2],
     /// The frozen (interface and kept) nodes, seeds of the march.
     seeds: Vec<usize>,
+    /// Per grid row: whether it holds a frozen node.
+    seeded_rows: Vec<bool>,
 }
 
 /// Node-centred grid shape `[nx, ny, nz]` with strides.
@@ -519,11 +539,14 @@ impl Reinitializer {
         let [_, sy, sz] = shape.stride;
         // Below this |phi| a node is kept (0: none).
         let tube = keep.unwrap_or(0.0);
+        self.seeded_rows.resize(len / nx, false);
         self.dist[..len]
             .par_chunks(nx)
             .zip(self.status[..len].par_chunks(nx))
+            .zip(self.seeded_rows.par_iter_mut())
             .enumerate()
-            .for_each(|(row, (dist, status))| {
+            .for_each(|(row, ((dist, status), seeded))| {
+                *seeded = false;
                 let c0 = [0, row % shape.n[1], row / shape.n[1]];
                 // Whether the row's nodes have all their axis neighbours
                 // off the row in the grid.
@@ -537,12 +560,14 @@ impl Reinitializer {
                     // Fast path: every neighbour strictly of p's sign and
                     // p not kept.
                     if inner && x > 0 && x + 1 < nx {
-                        let mut m = (p * phi[i - 1]).min(p * phi[i + 1]);
-                        m = m.min(p * phi[i - sy]).min(p * phi[i + sy]);
+                        // Independent tests (`&`, not `&&`): no branches.
+                        let same = |q: f64| p * q > 0.0;
+                        let mut plain = same(phi[i - 1]) & same(phi[i + 1]);
+                        plain &= same(phi[i - sy]) & same(phi[i + sy]);
                         if dims == 3 {
-                            m = m.min(p * phi[i - sz]).min(p * phi[i + sz]);
+                            plain &= same(phi[i - sz]) & same(phi[i + sz]);
                         }
-                        if m > 0.0 && p.abs() >= tube {
+                        if plain & (p.abs() >= tube) {
                             s.store(FAR, Relaxed);
                             continue;
                         }
@@ -551,6 +576,7 @@ impl Reinitializer {
                         d.store(v.to_bits(), Relaxed);
                         s.store(st, Relaxed);
                     };
+                    *seeded = true;
                     if p == 0.0 {
                         set(0.0, KNOWN);
                         continue;
@@ -602,12 +628,16 @@ impl Reinitializer {
                     set(dist, KNOWN);
                 }
             });
+        // The frozen nodes, from the rows that may hold one.
         self.seeds.clear();
-        let status = &self.status[..len];
+        let (status, seeded) = (&self.status[..len], &self.seeded_rows);
         self.seeds.par_extend(
-            (0..len)
+            (0..len / nx)
                 .into_par_iter()
-                .filter(|&i| status[i].load(Relaxed) == KNOWN),
+                .filter(|&row| seeded[row])
+                .flat_map_iter(|row| {
+                    (row * nx..(row + 1) * nx).filter(|&i| status[i].load(Relaxed) == KNOWN)
+                }),
         );
         self.seeds.len()
     }
