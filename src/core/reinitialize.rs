@@ -227,12 +227,36 @@ impl Shape {
     }
 }
 
+/// The smaller of two numbers that are not NaN (one instruction, where
+/// `f64::min` also orders NaN).
+#[inline]
+fn lesser(a: f64, b: f64) -> f64 {
+    if a < b {
+        a
+    } else {
+        b
+    }
+}
+
+/// The larger of two numbers that are not NaN.
+#[inline]
+fn greater(a: f64, b: f64) -> f64 {
+    if a < b {
+        b
+    } else {
+        a
+    }
+}
+
 /// Upwind Godunov update of `|grad T| = 1` at node `i` from the smallest
 /// accepted neighbour per axis (`a` unsorted, `INFINITY` for none).
-/// Cost: a sort of 3 numbers and up to 3 square roots.
+/// Cost: a 3-number sorting network (branch-free) and up to 3 square
+/// roots.
 #[inline]
-fn eikonal(mut a: [f64; 3], h: f64) -> f64 {
-    a.sort_unstable_by(f64::total_cmp);
+fn eikonal(a: [f64; 3], h: f64) -> f64 {
+    let (lo, hi) = (lesser(a[0], a[1]), greater(a[0], a[1]));
+    let mid = greater(lo, a[2]);
+    let a = [lesser(lo, a[2]), lesser(mid, hi), greater(mid, hi)];
     let mut t = a[0] + h;
     if t <= a[1] {
         return t;
@@ -304,7 +328,7 @@ impl Field<'_> {
         for (ax, slot) in a.iter_mut().enumerate().take(self.shape.dims()) {
             for j in self.shape.neighbours_at(i, c, ax).into_iter().flatten() {
                 if !known_only || self.status(j) == KNOWN {
-                    *slot = slot.min(self.dist(j));
+                    *slot = lesser(*slot, self.dist(j));
                 }
             }
         }
