@@ -1,6 +1,7 @@
 //! Runs a level-set preset from a scene file or inline TOML body and prints
-//! the final diagnostics and the wall time (release runs of the issue's
-//! validation cases: single vortex at h = 1/256, Enright at 100^3).
+//! the final diagnostics, the wall time and the throughput in band
+//! particle-steps per second (release runs of the validation cases: single
+//! vortex at h = 1/256, Enright at 100^3).
 //!
 //! Usage: `cargo run --release --example levelset_run -- SOLVER PRESET END "EXTRA TOML"`;
 //! `WINDOW=I,J,R` prints phi / h on the nodes within R of node (I, J) at the end,
@@ -32,7 +33,12 @@ fn main() {
         LevelSet::new(LevelSetConfig::from_scene(&scene).unwrap_or_else(|e| panic!("{e}")));
     let end: f64 = end.parse().unwrap();
     let plan = Plan {
-        frame_times: if end > 0.0 { vec![0.0, end] } else { vec![0.0] },
+        // 21 frames, for the mean particle count.
+        frame_times: if end > 0.0 {
+            (0..=20).map(|k| end * k as f64 / 20.0).collect()
+        } else {
+            vec![0.0]
+        },
         dt: scene.time.dt,
         fields: vec!["phi".into()],
     };
@@ -54,6 +60,22 @@ fn main() {
     }
     if let Some((_, d)) = frames.last() {
         println!("final {:?}", d.0);
+    }
+    // Throughput of whole steps: band particles (the mean over the frames)
+    // times steps over the wall time.
+    let counts: Vec<f64> = frames
+        .iter()
+        .filter_map(|(_, d)| d.get("n_particles"))
+        .collect();
+    if let (Some(steps), false) = (
+        frames.last().and_then(|(_, d)| d.get("step")),
+        counts.is_empty(),
+    ) {
+        let mean = counts.iter().sum::<f64>() / counts.len() as f64;
+        println!(
+            "{:.3e} band particle-steps/s ({steps} steps, {mean:.0} particles on average)",
+            mean * steps / wall
+        );
     }
     if let Ok(w) = std::env::var("WINDOW") {
         let w: Vec<usize> = w.split(',').map(|v| v.parse().unwrap()).collect();
