@@ -7,16 +7,16 @@
 //!
 //! ```text
 //! v*   = v + dt a_np                       non-pressure forces (gravity, Morris, Monaghan AV)
-//! v*  -= dt sum_j m (k_i/rho_i + k_j/rho_j) grad W_ij   constant-density solve (k, Jacobi)
+//! v*  -= dt sum_j m (k_i/rho_i + k_j/rho_j) grad W_ij   constant-density solve (k)
 //! x   += dt v*
 //! neighbours; rho_i = sum_j m W_ij; alpha_i            once per step
-//! v*  -= dt sum_j m (kv_i/rho_i + kv_j/rho_j) grad W_ij  divergence-free solve (kv, Jacobi)
+//! v*  -= dt sum_j m (kv_i/rho_i + kv_j/rho_j) grad W_ij  divergence-free solve (kv)
 //! v    = v*; a_np for the next step
 //! ```
 //!
 //! with the stiffness factor (the inverse Jacobi diagonal)
 //! `alpha_i = 1 / (|sum_j m grad W_ij|^2 + sum_{j fluid} |m grad W_ij|^2)`
-//! and the updates
+//! and the Jacobi increments
 //!
 //! ```text
 //! density:     dk_i  = rho_i alpha_i (rho*_i - rho0) / dt^2,  rho*_i = rho_i + dt Drho_i/Dt
@@ -26,7 +26,20 @@
 //! `k_i = p_i / rho_i` is a pressure over density, independent of `dt`, so
 //! both solves warm-start from the previous step's `k` and `kv` unscaled,
 //! and the pressure field reported is `p = rho (k + kv)`. The iterations
-//! are Jacobi's relaxed by [`relaxation`] (0.5 in 2D, 0.3 in 3D). With a free surface they are
+//! (`Settings::iteration`) are by default Chebyshev-accelerated Jacobi
+//! ([`Iteration::Chebyshev`]): each update is a weighted sum of the Jacobi
+//! increment above and the previous update, the weights those of the
+//! Chebyshev polynomials on the spectral interval [`spectral_bounds`]
+//! (0.1 to 5 in 2D, 0.1 to 6 in 3D). The operator over its Jacobi
+//! diagonal has eigenvalues up to about 4 in 2D and 5 in 3D, so plain
+//! Jacobi diverges and needs the relaxation [`relaxation`] (0.5 in 2D, 0.3
+//! in 3D; [`Iteration::Jacobi`]), which leaves the smooth modes to converge
+//! slowly: on the 3D dam break at 1e4 particles the relaxed Jacobi took
+//! 19.6 density iterations per step, the Chebyshev one 5.1. Conjugate
+//! gradients on the active set were tried: the projection needs the active
+//! set to grow from the bottom layer up within a solve, and restarting
+//! conjugate gradients on each set left most of the column with negative
+//! pressures and diverged. With a free surface the iterations are
 //! projected: `k_i` and `kv_i` stay >= 0, so a particle without pressure
 //! may expand; the residual counts `rho*_i - rho0` where `k_i > 0` or
 //! `rho*_i > rho0`. The divergence solve skips particles with fewer than
@@ -88,6 +101,25 @@ pub fn relaxation(dim: usize) -> f64 {
     }
 }
 
+/// Chebyshev interval `(lo, hi)` of the spectrum of `A / diag(A)` (the
+/// operator from `k` to the density change, over its Jacobi diagonal
+/// `1 / (rho_i alpha_i)`), on which [`Iteration::Chebyshev`] tunes its
+/// weights. A mode converges while its eigenvalue is inside `(0, hi +
+/// lo)`, so `hi` bounds the spectrum: 2D diverged at `hi` = 3 and 3.5
+/// (Jacobi at 0.8, `2 / 0.8` = 2.5, did too) and converges at 4 and 5; 3D
+/// diverged at 4 and converges at 5 and 6 (Jacobi: at 0.35, 5.7). `lo` is
+/// the smallest eigenvalue the warm-started residual excites much: in 3D at
+/// `hi` = 6 the dam break at 1e4 particles took 5.1 density iterations per
+/// step at `lo` = 0.1, 5.9 at 0.2 and 7.3 at 0.3 (5e4: 7.5, 12.1, 11.6);
+/// in 2D at `hi` = 5 the tank took 7.0 at 0.1 and 8.0 at 0.2.
+pub fn spectral_bounds(dim: usize) -> (f64, f64) {
+    if dim <= 2 {
+        (0.1, 5.0)
+    } else {
+        (0.1, 6.0)
+    }
+}
+
 /// Settings of the two solves (`[method]` keys of `dfsph`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Settings {
@@ -100,6 +132,19 @@ pub struct Settings {
     pub max_iterations: usize,
     /// Iteration cap of the divergence solve.
     pub max_divergence_iterations: usize,
+    /// The iteration of both solves.
+    pub iteration: Iteration,
+}
+
+/// The iteration of the pressure solves.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Iteration {
+    /// Projected Jacobi accelerated by Chebyshev polynomials on the
+    /// spectral interval of [`spectral_bounds`].
+    #[default]
+    Chebyshev,
+    /// Projected Jacobi relaxed by [`relaxation`] (the papers' iteration).
+    Jacobi,
 }
 
 /// Constants of the step.
@@ -481,7 +526,24 @@ pub fn apply_pressure<const D: usize>(
             kw[j] / ph.rho0
         };
     });
-    let kr = &*kr;
+    pressure_change(g, ph, kr, dt, dv);
+    for (ax, v) in vel.iter_mut().enumerate() {
+        v.par_iter_mut()
+            .zip(dv.par_iter())
+            .for_each(|(v, d)| *v += d[ax]);
+    }
+}
+
+/// `dv_i = -dt sum_j m (kr_i + kr_j) grad W_ij` for the fluid (walls: 0),
+/// `kr` in `k / rho` units for every particle. One sweep over the pairs,
+/// about 10 flops per pair.
+fn pressure_change<const D: usize>(
+    g: &Geometry<D>,
+    ph: &Physics<D>,
+    kr: &[f64],
+    dt: f64,
+    dv: &mut [[f64; D]],
+) {
     dv.par_iter_mut().enumerate().for_each(|(i, out)| {
         *out = [0.0; D];
         if g.kind[i] != 0 {
@@ -490,25 +552,20 @@ pub fn apply_pressure<const D: usize>(
         let ki = kr[i];
         let mut a = [0.0; D];
         g.for_pairs(i, |j, d, _, f| {
-            let s = ki + kr[j];
+            let s = (ki + kr[j]) * f;
             for x in 0..D {
-                a[x] += s * f * d[x];
+                a[x] += s * d[x];
             }
         });
         let c = -dt * ph.m;
         *out = std::array::from_fn(|x| c * a[x]);
     });
-    for (ax, v) in vel.iter_mut().enumerate() {
-        v.par_iter_mut()
-            .zip(dv.par_iter())
-            .for_each(|(v, d)| *v += d[ax]);
-    }
 }
 
-/// One projected Jacobi update of `kappa` from the per-particle target
-/// `err_i` (an increment `rho_i alpha_i err_i / scale`) into `dk`; returns
-/// the mean residual over the fluid (the error where a pressure acts or
-/// could act), relative to `rho0`.
+/// One projected update of `kappa` from the per-particle target `err_i`:
+/// `k_i <- k_i + w_res rho_i alpha_i err_i / scale + w_prev dk_i`
+/// (clamped at 0 with a free surface), the increment applied into `dk`
+/// (which holds the previous one on entry). O(N).
 #[allow(clippy::too_many_arguments)]
 fn jacobi_update<const D: usize>(
     kind: &[u32],
@@ -517,6 +574,7 @@ fn jacobi_update<const D: usize>(
     factor: &[f64],
     err: &[f64],
     scale: f64,
+    (w_res, w_prev): (f64, f64),
     kappa: &mut [f64],
     dk: &mut [f64],
 ) {
@@ -529,7 +587,7 @@ fn jacobi_update<const D: usize>(
                 *d = 0.0;
                 return;
             }
-            let mut next = *k + relaxation(D) * rho[i] * factor[i] * err[i] / scale;
+            let mut next = *k + w_res * rho[i] * factor[i] * err[i] / scale + w_prev * *d;
             if ph.free_surface {
                 next = next.max(0.0);
             }
@@ -563,11 +621,156 @@ fn mean_residual<const D: usize>(
     s / (n_fluid.max(1) as f64 * norm)
 }
 
+/// What a solve drives to zero.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Target {
+    /// The predicted density error `rho*_i - rho0` (the constant-density
+    /// solve).
+    Density,
+    /// The density rate `Drho_i/Dt` of the interior particles (the
+    /// divergence-free solve).
+    Divergence,
+}
+
+impl Target {
+    /// Scale `s` of the Jacobi increment `rho_i alpha_i e_i / s`.
+    fn scale(self, dt: f64) -> f64 {
+        match self {
+            Target::Density => dt * dt,
+            Target::Divergence => dt,
+        }
+    }
+}
+
+/// The residual `e` of `vel` into `rate`: `rho_i + dt Drho_i/Dt - rho0`
+/// (density) or `Drho_i/Dt` of the interior particles, 0 elsewhere
+/// (divergence). One sweep over the pairs and O(N).
+#[allow(clippy::too_many_arguments)]
+fn residual<const D: usize>(
+    g: &Geometry<D>,
+    ph: &Physics<D>,
+    rho: &[f64],
+    dt: f64,
+    target: Target,
+    interior: &[bool],
+    vel: &[Vec<f64>; D],
+    rate: &mut [f64],
+) {
+    density_rate(g, ph, vel, rate);
+    match target {
+        Target::Density => rate
+            .par_iter_mut()
+            .zip(rho.par_iter())
+            .for_each(|(r, rh)| *r = rh + dt * *r - ph.rho0),
+        Target::Divergence => rate
+            .par_iter_mut()
+            .zip(interior.par_iter())
+            .for_each(|(r, &ok)| {
+                if !ok {
+                    *r = 0.0;
+                }
+            }),
+    }
+}
+
+/// The warm start of a solve: `k` (clamped at 0 with a free surface, 0
+/// outside the interior for the divergence) and its wall pressures applied
+/// to `vel`, and the residual of the result into `b.rate`. Returns the
+/// mean residual. One sweep over the walls' pairs, two over the pairs.
+#[allow(clippy::too_many_arguments)]
+fn warm_start<const D: usize>(
+    g: &Geometry<D>,
+    ph: &Physics<D>,
+    rho: &[f64],
+    dt: f64,
+    target: Target,
+    k: &mut [f64],
+    b: &mut Buffers<D>,
+    vel: &mut [Vec<f64>; D],
+) -> f64 {
+    let inside = &b.interior;
+    k.par_iter_mut().enumerate().for_each(|(i, k)| {
+        if target == Target::Divergence && !inside[i] {
+            *k = 0.0;
+        } else if ph.free_surface {
+            *k = k.max(0.0);
+        }
+    });
+    let hydrostatic = target == Target::Density;
+    b.kw.par_iter_mut().for_each(|k| *k = 0.0);
+    wall_kappa(g, ph, k, hydrostatic, &mut b.kw, &mut b.dkw);
+    apply_pressure(g, ph, rho, k, &b.dkw, dt, &mut b.kr, &mut b.dv, vel);
+    residual(g, ph, rho, dt, target, &b.interior, vel, &mut b.rate);
+    mean_residual(g.kind, ph, k, &b.rate, ph.n_fluid, ph.rho0)
+}
+
+/// The iterations of a solve from its warm start, until the mean residual
+/// `err` is below `tol` (and at least `min_it`) or `max_it`: projected
+/// Jacobi, relaxed by [`relaxation`] or, with `chebyshev`, accelerated by
+/// the Chebyshev semi-iteration on [`spectral_bounds`] `(lo, hi)` (Saad,
+/// "Iterative methods for sparse linear systems", Algorithm 12.1, with
+/// the Jacobi increment `rho_i alpha_i e_i / s` as the preconditioned
+/// residual):
+///
+/// ```text
+/// theta = (hi + lo) / 2, delta = (hi - lo) / 2, sigma = theta / delta
+/// d_0 = z_0 / theta,                                     r_0 = 1 / sigma
+/// d_n = r_n r_(n-1) d_(n-1) + (2 r_n / delta) z_n,       r_n = 1 / (2 sigma - r_(n-1))
+/// k  <- max(k + d_n, 0);  d_n <- the increment applied
+/// ```
+///
+/// The projection feeds the increment actually applied into the next one,
+/// as in Wang's (2015) Chebyshev-accelerated projective dynamics. Cost per
+/// iteration: one sweep over the walls' pairs, two over the fluid's pairs,
+/// O(N) besides.
+#[allow(clippy::too_many_arguments)]
+fn iterate<const D: usize>(
+    g: &Geometry<D>,
+    ph: &Physics<D>,
+    rho: &[f64],
+    dt: f64,
+    target: Target,
+    (tol, min_it, max_it): (f64, usize, usize),
+    mut err: f64,
+    chebyshev: bool,
+    k: &mut [f64],
+    b: &mut Buffers<D>,
+    vel: &mut [Vec<f64>; D],
+) -> (usize, f64) {
+    let s = target.scale(dt);
+    let hydrostatic = target == Target::Density;
+    let (lo, hi) = spectral_bounds(D);
+    let (theta, delta) = (0.5 * (hi + lo), 0.5 * (hi - lo));
+    let sigma = theta / delta;
+    let mut rho_k = 1.0 / sigma;
+    let mut it = 0;
+    while (err > tol || it < min_it) && it < max_it {
+        // Weights of the residual's Jacobi increment and of the previous
+        // increment.
+        let w = if !chebyshev {
+            (relaxation(D), 0.0)
+        } else if it == 0 {
+            (1.0 / theta, 0.0)
+        } else {
+            let next = 1.0 / (2.0 * sigma - rho_k);
+            let w = (2.0 * next / delta, next * rho_k);
+            rho_k = next;
+            w
+        };
+        jacobi_update(g.kind, ph, rho, &b.factor, &b.rate, s, w, k, &mut b.dk);
+        wall_kappa(g, ph, k, hydrostatic, &mut b.kw, &mut b.dkw);
+        apply_pressure(g, ph, rho, &b.dk, &b.dkw, dt, &mut b.kr, &mut b.dv, vel);
+        residual(g, ph, rho, dt, target, &b.interior, vel, &mut b.rate);
+        err = mean_residual(g.kind, ph, k, &b.rate, ph.n_fluid, ph.rho0);
+        it += 1;
+    }
+    (it, err)
+}
+
 /// The constant-density solve on the predicted velocities `vel`: warm
-/// start from `b.kappa`, then Jacobi iterations until the mean density
-/// error is below the tolerance (at least two) or the cap. Returns
-/// (iterations, final mean relative error). Cost per iteration: two sweeps
-/// over the pairs.
+/// start from `b.kappa`, then the iteration of `set` until the mean
+/// density error is below the tolerance (at least two iterations) or the
+/// cap. Returns (iterations, final mean relative error).
 pub fn solve_density<const D: usize>(
     g: &Geometry<D>,
     ph: &Physics<D>,
@@ -577,50 +780,24 @@ pub fn solve_density<const D: usize>(
     b: &mut Buffers<D>,
     vel: &mut [Vec<f64>; D],
 ) -> (usize, f64) {
-    if ph.free_surface {
-        b.kappa.par_iter_mut().for_each(|k| *k = k.max(0.0));
-    }
-    b.kw.par_iter_mut().for_each(|k| *k = 0.0);
-    wall_kappa(g, ph, &b.kappa, true, &mut b.kw, &mut b.dkw);
-    apply_pressure(g, ph, rho, &b.kappa, &b.dkw, dt, &mut b.kr, &mut b.dv, vel);
-    let predicted = |b: &mut Buffers<D>| {
-        // rate <- rho*_i - rho0 = rho_i + dt Drho_i/Dt - rho0
-        b.rate
-            .par_iter_mut()
-            .zip(rho.par_iter())
-            .for_each(|(r, rh)| *r = rh + dt * *r - ph.rho0);
+    let mut k = std::mem::take(&mut b.kappa);
+    let target = Target::Density;
+    let err = warm_start(g, ph, rho, dt, target, &mut k, b, vel);
+    let stop = (set.density_tolerance, 2, set.max_iterations);
+    let out = match set.iteration {
+        Iteration::Jacobi => iterate(g, ph, rho, dt, target, stop, err, false, &mut k, b, vel),
+        Iteration::Chebyshev => iterate(g, ph, rho, dt, target, stop, err, true, &mut k, b, vel),
     };
-    density_rate(g, ph, vel, &mut b.rate);
-    predicted(b);
-    let mut err = mean_residual(g.kind, ph, &b.kappa, &b.rate, ph.n_fluid, ph.rho0);
-    let mut it = 0;
-    while (err > set.density_tolerance || it < 2) && it < set.max_iterations {
-        jacobi_update(
-            g.kind,
-            ph,
-            rho,
-            &b.factor,
-            &b.rate,
-            dt * dt,
-            &mut b.kappa,
-            &mut b.dk,
-        );
-        wall_kappa(g, ph, &b.kappa, true, &mut b.kw, &mut b.dkw);
-        apply_pressure(g, ph, rho, &b.dk, &b.dkw, dt, &mut b.kr, &mut b.dv, vel);
-        density_rate(g, ph, vel, &mut b.rate);
-        predicted(b);
-        err = mean_residual(g.kind, ph, &b.kappa, &b.rate, ph.n_fluid, ph.rho0);
-        it += 1;
-    }
-    (it, err)
+    b.kappa = k;
+    out
 }
 
 /// The divergence-free solve on `vel` (after the position update and the
-/// new densities and factors): warm start from `b.kappa_v`, then Jacobi
-/// iterations until the mean `Drho/Dt / rho0` is below the tolerance (at
-/// least one) or the cap. Particles short of neighbours take no part.
-/// Returns (iterations, final mean relative rate in 1/s). Cost per
-/// iteration: two sweeps over the pairs.
+/// new densities and factors): warm start from `b.kappa_v`, then the
+/// iteration of `set` until the mean `Drho/Dt / rho0` is below the
+/// tolerance (at least one iteration) or the cap. Particles short of
+/// neighbours take no part. Returns (iterations, final mean relative rate
+/// in 1/s).
 pub fn solve_divergence<const D: usize>(
     g: &Geometry<D>,
     ph: &Physics<D>,
@@ -630,58 +807,16 @@ pub fn solve_divergence<const D: usize>(
     b: &mut Buffers<D>,
     vel: &mut [Vec<f64>; D],
 ) -> (usize, f64) {
-    let clamp = |b: &mut Buffers<D>| {
-        let inside = &b.interior;
-        b.rate
-            .par_iter_mut()
-            .zip(inside.par_iter())
-            .for_each(|(r, &ok)| {
-                if !ok {
-                    *r = 0.0;
-                }
-            });
+    let mut k = std::mem::take(&mut b.kappa_v);
+    let target = Target::Divergence;
+    let err = warm_start(g, ph, rho, dt, target, &mut k, b, vel);
+    let stop = (set.divergence_tolerance, 1, set.max_divergence_iterations);
+    let out = match set.iteration {
+        Iteration::Jacobi => iterate(g, ph, rho, dt, target, stop, err, false, &mut k, b, vel),
+        Iteration::Chebyshev => iterate(g, ph, rho, dt, target, stop, err, true, &mut k, b, vel),
     };
-    {
-        let inside = &b.interior;
-        b.kappa_v
-            .par_iter_mut()
-            .zip(inside.par_iter())
-            .for_each(|(k, &ok)| {
-                if !ok {
-                    *k = 0.0;
-                } else if ph.free_surface {
-                    *k = k.max(0.0);
-                }
-            });
-    }
-    b.kw.par_iter_mut().for_each(|k| *k = 0.0);
-    wall_kappa(g, ph, &b.kappa_v, false, &mut b.kw, &mut b.dkw);
-    apply_pressure(
-        g, ph, rho, &b.kappa_v, &b.dkw, dt, &mut b.kr, &mut b.dv, vel,
-    );
-    density_rate(g, ph, vel, &mut b.rate);
-    clamp(b);
-    let mut err = mean_residual(g.kind, ph, &b.kappa_v, &b.rate, ph.n_fluid, ph.rho0);
-    let mut it = 0;
-    while (err > set.divergence_tolerance || it < 1) && it < set.max_divergence_iterations {
-        jacobi_update(
-            g.kind,
-            ph,
-            rho,
-            &b.factor,
-            &b.rate,
-            dt,
-            &mut b.kappa_v,
-            &mut b.dk,
-        );
-        wall_kappa(g, ph, &b.kappa_v, false, &mut b.kw, &mut b.dkw);
-        apply_pressure(g, ph, rho, &b.dk, &b.dkw, dt, &mut b.kr, &mut b.dv, vel);
-        density_rate(g, ph, vel, &mut b.rate);
-        clamp(b);
-        err = mean_residual(g.kind, ph, &b.kappa_v, &b.rate, ph.n_fluid, ph.rho0);
-        it += 1;
-    }
-    (it, err)
+    b.kappa_v = k;
+    out
 }
 
 /// Non-pressure accelerations of the fluid into `acc` (walls: 0): gravity,

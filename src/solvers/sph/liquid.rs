@@ -265,6 +265,7 @@ impl<const D: usize> LiquidConfig<D> {
                 ),
                 max_iterations: m.usize("max_iterations", 100, 2, 100_000),
                 max_divergence_iterations: m.usize("max_divergence_iterations", 100, 1, 100_000),
+                iteration: dfsph::Iteration::default(),
             })
         } else {
             Pressure::Wcsph
@@ -1651,6 +1652,59 @@ mod tests {
         assert!(s.check().is_ok());
         assert!(front > 1.05 && front < 1.6, "front {front} at t = 0.2");
         assert!(worst <= 5e-4, "density solve ended at {worst:.2e}");
+    }
+
+    /// Mean density iterations of the frames' last steps and the worst
+    /// final density error of `sc` run to `end` in frames of `every` with
+    /// the given iteration.
+    fn solve_iterations<const D: usize>(
+        sc: &Scene,
+        end: f64,
+        every: f64,
+        iteration: dfsph::Iteration,
+    ) -> (f64, f64) {
+        let mut c = LiquidConfig::<D>::from_scene(sc).unwrap();
+        match &mut c.pressure {
+            Pressure::Dfsph(set) => set.iteration = iteration,
+            Pressure::Wcsph => unreachable!("a dfsph scene"),
+        }
+        let mut s = Liquid::<D>::new(c);
+        let (it, _, worst) = dfsph_run(&mut s, end, every);
+        (it, worst)
+    }
+
+    #[test]
+    fn dfsph_chebyshev_needs_fewer_iterations_than_relaxed_jacobi() {
+        use dfsph::Iteration::{Chebyshev, Jacobi};
+        let tank = scene("sph2d", "hydrostatic_tank", 0.05, 0.5, DFSPH_TANK);
+        let dam = scene("sph2d", "dam_break", 1.0 / 16.0, 0.4, DFSPH);
+        let cases = [
+            (
+                "2D tank",
+                solve_iterations::<2>(&tank, 0.5, 0.05, Chebyshev),
+                solve_iterations::<2>(&tank, 0.5, 0.05, Jacobi),
+                1e-4,
+            ),
+            (
+                "2D dam break",
+                solve_iterations::<2>(&dam, 0.4, 0.02, Chebyshev),
+                solve_iterations::<2>(&dam, 0.4, 0.02, Jacobi),
+                5e-4,
+            ),
+        ];
+        for (name, (cheb, cheb_err), (jac, jac_err), tol) in cases {
+            eprintln!(
+                "dfsph {name}: density iterations per step {cheb:.1} (Chebyshev) vs {jac:.1} (relaxed Jacobi), worst final errors {cheb_err:.2e} and {jac_err:.2e}"
+            );
+            assert!(cheb_err <= tol, "{name}: Chebyshev ended at {cheb_err:.2e}");
+            assert!(jac_err <= tol, "{name}: Jacobi ended at {jac_err:.2e}");
+            // Measured 4.5 against 14.3 (tank) and 5.5 against 10.9 (dam
+            // break); the 3D dam break at 1e4 particles: 5.1 against 19.6.
+            assert!(
+                cheb < 0.6 * jac,
+                "{name}: Chebyshev {cheb:.1} iterations per step against Jacobi {jac:.1}"
+            );
+        }
     }
 
     #[test]
