@@ -1553,8 +1553,9 @@ mod tests {
             1.0 / h,
             s.dt_limit
         );
-        // Measured 0.0257 (layer mean, against the surface the particles
-        // represent) at t = 2 and H/dx = 20: the 1 % is missed
+        // Measured 0.0250 (0.0257 with the relaxed Jacobi; layer mean,
+        // against the surface the particles represent) at t = 2 and H/dx =
+        // 20: the 1 % is missed
         // (wcsph: 0.3 %). The two layers under the free surface, short of
         // neighbours, have a summation density below rho0 and no pressure;
         // they fall by about half a spacing at the start and set the column
