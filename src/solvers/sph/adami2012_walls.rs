@@ -74,13 +74,14 @@ pub fn extrapolate<const D: usize>(
                 sw += w;
                 sp += w * (inp.p[j] + inp.rho[j] * gd);
             }
-            // Not clamped at 0: a wall above the free surface takes the
-            // hydrostatic field's suction, which cancels in the pair term
-            // `p_i / rho_i^2 + p_w / rho_w^2` the pressure of a surface
-            // particle beside it. Clamped, the side walls above a tank's
-            // surface pushed its top corner particles off (0.5 m/s^2 at
-            // H/dx = 20) and set the tank sloshing: 8.9e-3 sqrt(g H) at
-            // t = 0.25 against 3.3e-3 without the clamp.
+            // Not clamped at 0: under a free surface a negative pressure
+            // marks a dry wall (above the hydrostatic extension of the
+            // surface), which the wcsph rates leave out. Clamped and kept,
+            // the side walls above a tank's surface pushed its top corner
+            // particles off (0.5 m/s^2 at H/dx = 20) and set the tank
+            // sloshing: 8.9e-3 sqrt(g H) at t = 0.25; kept with their
+            // suction, 3.3e-3 at t = 2 (a pair of cells along the side
+            // walls); left out, 0.35e-3.
             *p = if sw > 0.0 { sp / sw } else { 0.0 };
             *rw = rho_of_p(*p);
         });

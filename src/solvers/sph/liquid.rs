@@ -869,6 +869,7 @@ impl<const D: usize> Liquid<D> {
             delta: self.config.delta,
             g: self.config.gravity(self.t),
             hydrostatic: self.config.preset.rest_surface().is_some(),
+            free_surface: self.config.preset.has_gravity(),
         }
     }
 
@@ -1348,33 +1349,59 @@ mod tests {
         );
     }
 
-    /// The settling target for both methods, not met yet:
-    /// frames every 0.25 to t = 2 from the hydrostatic start, the last one
-    /// checked. Measured (max speed / sqrt(g H)): wcsph 3.3e-3 at t = 0.25,
-    /// 0.9-1.3e-3 from t = 0.75 to 1.5, then 3e-3 at t = 2 (was ~2e-2): a
-    /// pair of cells along the side walls (down 1.5 dx from the wall, up
-    /// 3.5 dx from it) grows at about 1/s, with or without density
-    /// diffusion and shifting, faster without artificial viscosity; dfsph
-    /// 1.1e-2 (was 3.35e-2), the two layers under the free surface, short
-    /// of neighbours, falling by half a spacing and setting the column
-    /// sloshing.
+    /// Max speed / sqrt(g H) of a tank of depth 1 at H/dx = 20, frames
+    /// every 0.25 to t = 2 from the hydrostatic start.
+    fn tank_speed_history(method: &str) -> Vec<f64> {
+        let sc = scene("sph2d", "hydrostatic_tank", 0.05, 2.0, method);
+        let mut s = Liquid::<2>::new(LiquidConfig::<2>::from_scene(&sc).unwrap());
+        let frames = run_to(&mut s, (0..=8).map(|k| k as f64 * 0.25).collect());
+        let hist: Vec<f64> = frames
+            .iter()
+            .map(|f| f.1.get("max_speed").unwrap() / (9.81f64).sqrt())
+            .collect();
+        let shown: Vec<String> = hist.iter().map(|v| format!("{v:.2e}")).collect();
+        eprintln!(
+            "tank {method:?}: max speed / sqrt(gH) every 0.25: {}",
+            shown.join(" ")
+        );
+        hist
+    }
+
+    /// The settling target: below 1e-3 sqrt(g H) in every frame
+    /// from t = 0.5 to 2. Measured (wcsph): 1.5e-3 at t = 0.25 (the start's
+    /// transient), then 0.53, 0.42, 0.30, 0.22, 0.31, 0.19, 0.35 e-3. It
+    /// was 2.8e-3 at t = 0.5 and 3.3e-3 at t = 2 while the dry walls above
+    /// the surface stayed in the sums (the module doc of `wcsph`):
+    /// their suction drove a pair of cells along the side walls. Past the
+    /// window a slower mode of the whole column grows (1.1e-3 at t = 2.5,
+    /// 5e-3 by t = 3.5, with or without density diffusion and shifting;
+    /// alpha = 0.05 delays it to 1.6e-3 at t = 4).
     #[test]
-    #[ignore = "spurious currents reach 3.3e-3 (wcsph) and 1.1e-2 (dfsph) sqrt(gH) at t = 2; target 1e-3 not met"]
     fn hydrostatic_tank_particles_stay_at_rest() {
-        let mut speeds = Vec::new();
-        for method in ["", DFSPH_TANK] {
-            let sc = scene("sph2d", "hydrostatic_tank", 0.05, 2.0, method);
-            let mut s = Liquid::<2>::new(LiquidConfig::<2>::from_scene(&sc).unwrap());
-            let frames = run_to(&mut s, (0..=8).map(|k| k as f64 * 0.25).collect());
-            let hist: Vec<f64> = frames
-                .iter()
-                .map(|f| (f.1.get("max_speed").unwrap() / (9.81f64).sqrt() * 1e5).round() / 1e5)
-                .collect();
-            eprintln!("tank {method:?}: max speed / sqrt(gH) every 0.25: {hist:?}");
-            speeds.push(*hist.last().unwrap());
+        let hist = tank_speed_history("");
+        for (k, v) in hist.iter().enumerate().skip(2) {
+            assert!(
+                *v < 1e-3,
+                "max speed {v:.2e} sqrt(gH) at t = {} after settling",
+                k as f64 * 0.25
+            );
         }
-        for v in speeds {
-            assert!(v < 1e-3, "max speed {v:.2e} sqrt(gH) after settling");
+    }
+
+    /// The same target for dfsph, not met: 1.1e-2 sqrt(g H) at t = 2
+    /// (2.7e-2 at its worst, t = 1.25). The two layers under the free
+    /// surface, short of neighbours, fall by about half a spacing and set
+    /// the column sloshing.
+    #[test]
+    #[ignore = "dfsph: 1.1e-2 sqrt(gH) at t = 2 (surface layers fall and the column sloshes); target 1e-3 not met"]
+    fn dfsph_hydrostatic_tank_particles_stay_at_rest() {
+        let hist = tank_speed_history(DFSPH_TANK);
+        for (k, v) in hist.iter().enumerate().skip(2) {
+            assert!(
+                *v < 1e-3,
+                "max speed {v:.2e} sqrt(gH) at t = {} after settling",
+                k as f64 * 0.25
+            );
         }
     }
 

@@ -20,7 +20,16 @@
 //! truncate the sum), and drives a circulation; with `rho^H` removed it
 //! vanishes on the hydrostatic state exactly, not only to first order. Walls enter through the
 //! pressure and density of [`super::adami2012_walls`] and, in the viscous
-//! term, their no-slip velocity.
+//! term, their no-slip velocity. Under a free surface a wall whose
+//! extrapolated pressure is negative is dry (its point lies above the
+//! hydrostatic extension of the surface, where the mirrored fluid would
+//! be vacuum) and is left out of every sum: the particles at the top of a
+//! side wall then see what the interior's surface particles see, nothing
+//! above them. With the dry walls' suction in the sums, the top corner
+//! particles were pulled up and along the wall and drove a pair of cells
+//! along the side walls (hydrostatic tank, H/dx = 20: max speed 3.3e-3
+//! sqrt(g H) at t = 2, 5.6e-3 at t = 0.125; without the dry walls
+//! 0.35e-3 and 2.2e-3).
 //!
 //! Particle shifting (Lind et al. 2012): after each step
 //! `dr_i = -A h |v_i| dt sum_j V_j (1 + 0.2 (W_ij / W(dx))^4) grad W_ij`,
@@ -61,6 +70,11 @@ pub struct Physics<const D: usize> {
     /// Whether the density diffusion removes the hydrostatic density
     /// `rho_h` of [`State::rho_h`] (free-surface presets under gravity).
     pub hydrostatic: bool,
+    /// Free-surface presets (pressure 0 at the surface): walls whose
+    /// extrapolated pressure is negative (dry, above the free surface) are
+    /// left out of the rates. Off for closed boxes, where a negative
+    /// pressure is no sign of a surface.
+    pub free_surface: bool,
 }
 
 /// The hydrostatic density `rho0 ((p_h / B) + 1)^(1/7)` of the Tait
@@ -137,6 +151,13 @@ pub fn rates<const D: usize>(
                     continue;
                 }
                 let wall = s.kind[j] != 0;
+                // A dry wall (free surface, extrapolated pressure below the
+                // surface's 0) stands for the vacuum above the fluid: left
+                // out, as the interior's surface particles have no
+                // neighbours above them.
+                if wall && ph.free_surface && s.p[j] < 0.0 {
+                    continue;
+                }
                 let vj = vel(j);
                 let (rj, pj) = (s.rho[j], s.p[j]);
                 let mut vdotg = 0.0;
