@@ -1339,7 +1339,8 @@ mod tests {
             "hydrostatic tank 2D wcsph H/dx = 20: layer-mean pressure error {err:.4} of rho0 g H (worst frame of t = 0.5-1; single particles {single:.4} at t = 1), surface {:.4}, max speed {v:.2e} sqrt(gH)",
             represented_surface(&s)
         );
-        // Measured 0.0026 at H/dx = 20 (0.0252 before: at h/dx = 1.3 the
+        // Measured 0.0023 at H/dx = 20 (0.0026 with the dry walls above the
+        // surface in the sums; 0.0252 before: at h/dx = 1.3 the
         // lattice gradient sum of Wendland C2 is 0.974, and the column
         // needed a 2.6 % steeper gradient; the "free-surface offset" was
         // that). The bound: 1 %.
@@ -1446,7 +1447,8 @@ mod tests {
             "dam break 2D a/16: Martin & Moyce mean deviation {:.1}%",
             100.0 * dev
         );
-        // Measured 5.8 % (7.3 % at h/dx = 1.3); dfsph: dfsph_dam_break_2d.
+        // Measured 6.0 % (5.8 % with the dry walls above the column in the
+        // sums, 7.3 % at h/dx = 1.3); dfsph: dfsph_dam_break_2d.
         // The bound: 8 %.
         assert!(
             dev < 0.08,
@@ -1591,7 +1593,7 @@ mod tests {
         );
         // Measured 1.11e-2 sqrt(gH) (3.35e-2 before h/dx = 1.5 and the
         // hydrostatic start): the settling target 1e-3 is missed by 10x
-        // (wcsph: 3.3e-3); the column keeps sloshing. Bound: 5e-2.
+        // (wcsph: 3.5e-4); the column keeps sloshing. Bound: 5e-2.
         assert!(v < 5e-2, "max speed {v:.2e} sqrt(gH) after settling");
         // Every frame's last density solve reached its tolerance (1e-4).
         assert!(worst <= 1e-4, "density solve ended at {worst:.2e}");
