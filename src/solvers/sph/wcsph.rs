@@ -23,9 +23,10 @@
 //! term, their no-slip velocity. Under a free surface a wall whose
 //! extrapolated pressure is negative is dry (its point lies above the
 //! hydrostatic extension of the surface, where the mirrored fluid would
-//! be vacuum) and is left out of every sum: the particles at the top of a
-//! side wall then see what the interior's surface particles see, nothing
-//! above them. With the dry walls' suction in the sums, the top corner
+//! be vacuum) and is left out of the rates' sums: the particles at the
+//! top of a side wall then see what the interior's surface particles see,
+//! nothing above them. Shifting keeps the dry walls (leaving them out
+//! there too gave 0.45e-3 sqrt(g H) at t = 2 instead of 0.35e-3). With the dry walls' suction in the sums, the top corner
 //! particles were pulled up and along the wall and drove a pair of cells
 //! along the side walls (hydrostatic tank, H/dx = 20: max speed 3.3e-3
 //! sqrt(g H) at t = 2, 5.6e-3 at t = 0.125; without the dry walls
