@@ -458,6 +458,20 @@ mod tests {
         eprintln!("{report}");
     }
 
+    /// `f` of each node's offset from (0.5, 0.49, 0.51), the centre of the
+    /// tests' spheres, on the `n^3` grid of spacing `h` from the origin.
+    fn off_centre_sphere(n: usize, h: f64, f: impl Fn([f64; 3]) -> f64) -> Vec<f64> {
+        (0..n * n * n)
+            .map(|k| {
+                f([
+                    (k % n) as f64 * h - 0.5,
+                    ((k / n) % n) as f64 * h - 0.49,
+                    (k / (n * n)) as f64 * h - 0.51,
+                ])
+            })
+            .collect()
+    }
+
     #[test]
     fn enclosed_area_and_volume_converge_at_second_order() {
         let (a, b) = (1.5, 0.75);
@@ -484,16 +498,7 @@ mod tests {
         // Sphere of radius 0.3: volume and area.
         let n = 41;
         let h = 1.0 / 40.0;
-        let phi: Vec<f64> = (0..n * n * n)
-            .map(|k| {
-                let (x, y, z) = (
-                    (k % n) as f64 * h - 0.5,
-                    ((k / n) % n) as f64 * h - 0.49,
-                    (k / (n * n)) as f64 * h - 0.51,
-                );
-                (x * x + y * y + z * z).sqrt() - 0.3
-            })
-            .collect();
+        let phi = off_centre_sphere(n, h, |[x, y, z]| (x * x + y * y + z * z).sqrt() - 0.3);
         let v = enclosed_measure(DeltaKind::Smereka, [n, n, n], h, &phi);
         let s = interface_measure(DeltaKind::Smereka, [n, n, n], h, &phi);
         let (ve, se) = (4.0 / 3.0 * PI * 0.027, 4.0 * PI * 0.09);
@@ -544,16 +549,8 @@ mod tests {
         let mut errs = Vec::new();
         for n in [21usize, 41, 81] {
             let h = 1.0 / (n - 1) as f64;
-            let phi: Vec<f64> = (0..n * n * n)
-                .map(|k| {
-                    let (x, y, z) = (
-                        (k % n) as f64 * h - 0.5,
-                        ((k / n) % n) as f64 * h - 0.49,
-                        (k / (n * n)) as f64 * h - 0.51,
-                    );
-                    (x * x + y * y + z * z - 0.09) * (1.0 + x)
-                })
-                .collect();
+            let phi =
+                off_centre_sphere(n, h, |[x, y, z]| (x * x + y * y + z * z - 0.09) * (1.0 + x));
             let s = interface_measure(DeltaKind::Geometric, [n, n, n], h, &phi);
             errs.push(((s - 0.36 * PI) / (0.36 * PI)).abs());
         }

@@ -97,7 +97,6 @@ const KNOWN: u8 = 2;
 #[derive(Debug)]
 struct RadixHeap {
     last: u64,
-    len: usize,
     /// Bit `b - 1` set when bucket `b >= 1` is not empty.
     occupied: u64,
     buckets: Vec<Vec<(u64, u32)>>,
@@ -109,7 +108,6 @@ impl Default for RadixHeap {
     fn default() -> Self {
         RadixHeap {
             last: 0,
-            len: 0,
             occupied: 0,
             buckets: (0..65).map(|_| Vec::new()).collect(),
             spill: Vec::new(),
@@ -120,7 +118,7 @@ impl Default for RadixHeap {
 impl RadixHeap {
     fn clear(&mut self) {
         self.buckets.iter_mut().for_each(Vec::clear);
-        (self.last, self.len, self.occupied) = (0, 0, 0);
+        (self.last, self.occupied) = (0, 0);
     }
 
     #[inline]
@@ -133,7 +131,6 @@ impl RadixHeap {
         debug_assert!(t >= 0.0);
         let key = t.to_bits().max(self.last);
         self.put(key, node as u32);
-        self.len += 1;
     }
 
     #[inline]
@@ -149,25 +146,21 @@ impl RadixHeap {
     /// particular order).
     #[inline]
     fn pop(&mut self) -> Option<(f64, usize)> {
-        if self.len == 0 {
-            return None;
-        }
         if self.buckets[0].is_empty() {
             if self.occupied == 0 {
                 return None;
             }
             let b = self.occupied.trailing_zeros() as usize + 1;
             self.occupied &= !(1 << (b - 1));
-            std::mem::swap(&mut self.spill, &mut self.buckets[b]);
-            self.last = self.spill.iter().map(|e| e.0).min().unwrap_or(self.last);
-            let spill = std::mem::take(&mut self.spill);
+            let mut spill = std::mem::take(&mut self.spill);
+            std::mem::swap(&mut spill, &mut self.buckets[b]);
+            self.last = spill.iter().map(|e| e.0).min().unwrap_or(self.last);
             for &(key, node) in &spill {
                 self.put(key, node);
             }
+            spill.clear();
             self.spill = spill;
-            self.spill.clear();
         }
-        self.len -= 1;
         self.buckets[0]
             .pop()
             .map(|(key, node)| (f64::from_bits(key), node as usize))
@@ -605,7 +598,7 @@ impl Reinitializer {
                         set(0.0, KNOWN);
                         continue;
                     }
-                    if keep.is_some_and(|tube| p.abs() < tube) {
+                    if p.abs() < tube {
                         set(p.abs(), KNOWN);
                         continue;
                     }

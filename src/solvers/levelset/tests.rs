@@ -105,21 +105,8 @@ fn thin_ring_area_change(sheet_fit: bool) -> (f64, u64) {
         "ring area {} vs {exact}",
         s.area0
     );
-    let plan = Plan {
-        frame_times: vec![0.0, 0.25],
-        dt: None,
-        fields: vec!["phi".into()],
-    };
-    let mut frames = Vec::new();
-    let r = run(
-        &mut s,
-        &plan,
-        &mut frames,
-        &AtomicBool::new(false),
-        &mut |_| {},
-    )
-    .unwrap();
-    assert_eq!(r.outcome, Outcome::Completed);
+    let (outcome, _, _) = run_to(&mut s, 0.25);
+    assert_eq!(outcome, Outcome::Completed);
     (s.area() / s.area0 - 1.0, s.refitted as u64)
 }
 

@@ -640,6 +640,14 @@ impl Target {
             Target::Divergence => dt,
         }
     }
+
+    /// The solve's `k` (`kappa` or `kappa_v`), kept between steps.
+    fn kappa<const D: usize>(self, b: &mut Buffers<D>) -> &mut Vec<f64> {
+        match self {
+            Target::Density => &mut b.kappa,
+            Target::Divergence => &mut b.kappa_v,
+        }
+    }
 }
 
 /// The residual `e` of `vel` into `rate`: `rho_i + dt Drho_i/Dt - rho0`
@@ -780,16 +788,8 @@ pub fn solve_density<const D: usize>(
     b: &mut Buffers<D>,
     vel: &mut [Vec<f64>; D],
 ) -> (usize, f64) {
-    let mut k = std::mem::take(&mut b.kappa);
-    let target = Target::Density;
-    let err = warm_start(g, ph, rho, dt, target, &mut k, b, vel);
     let stop = (set.density_tolerance, 2, set.max_iterations);
-    let out = match set.iteration {
-        Iteration::Jacobi => iterate(g, ph, rho, dt, target, stop, err, false, &mut k, b, vel),
-        Iteration::Chebyshev => iterate(g, ph, rho, dt, target, stop, err, true, &mut k, b, vel),
-    };
-    b.kappa = k;
-    out
+    solve(g, ph, set, rho, dt, Target::Density, stop, b, vel)
 }
 
 /// The divergence-free solve on `vel` (after the position update and the
@@ -807,15 +807,29 @@ pub fn solve_divergence<const D: usize>(
     b: &mut Buffers<D>,
     vel: &mut [Vec<f64>; D],
 ) -> (usize, f64) {
-    let mut k = std::mem::take(&mut b.kappa_v);
-    let target = Target::Divergence;
-    let err = warm_start(g, ph, rho, dt, target, &mut k, b, vel);
     let stop = (set.divergence_tolerance, 1, set.max_divergence_iterations);
-    let out = match set.iteration {
-        Iteration::Jacobi => iterate(g, ph, rho, dt, target, stop, err, false, &mut k, b, vel),
-        Iteration::Chebyshev => iterate(g, ph, rho, dt, target, stop, err, true, &mut k, b, vel),
-    };
-    b.kappa_v = k;
+    solve(g, ph, set, rho, dt, Target::Divergence, stop, b, vel)
+}
+
+/// A solve of `target`: warm start from its `k` in `b`, then the iteration
+/// of `set` with the stopping rule `stop` ([`iterate`]).
+#[allow(clippy::too_many_arguments)]
+fn solve<const D: usize>(
+    g: &Geometry<D>,
+    ph: &Physics<D>,
+    set: &Settings,
+    rho: &[f64],
+    dt: f64,
+    target: Target,
+    stop: (f64, usize, usize),
+    b: &mut Buffers<D>,
+    vel: &mut [Vec<f64>; D],
+) -> (usize, f64) {
+    let mut k = std::mem::take(target.kappa(b));
+    let err = warm_start(g, ph, rho, dt, target, &mut k, b, vel);
+    let chebyshev = set.iteration == Iteration::Chebyshev;
+    let out = iterate(g, ph, rho, dt, target, stop, err, chebyshev, &mut k, b, vel);
+    *target.kappa(b) = k;
     out
 }
 
