@@ -6,7 +6,8 @@
 //! Usage: `cargo run --release --example levelset_run -- SOLVER PRESET END "EXTRA TOML"`;
 //! `WINDOW=I,J,R` prints phi / h on the nodes within R of node (I, J) at the end,
 //! `DUMP=S` the sign of phi on every S-th node, `HISTORY=1` the area change
-//! and interface length of every frame.
+//! and interface length of every frame, `PHI_OUT=FILE` writes the final grid
+//! phi (little-endian f64, x fastest).
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
@@ -98,6 +99,12 @@ fn main() {
                 .collect();
             println!("{j:4} {}", row.join(" "));
         }
+    }
+    if let Ok(path) = std::env::var("PHI_OUT") {
+        // The grid phi as little-endian f64, x fastest.
+        let g = solver.phi_grid();
+        let bytes: Vec<u8> = g.values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        std::fs::write(&path, bytes).unwrap();
     }
     if let Ok(step) = std::env::var("DUMP") {
         let step: usize = step.parse().unwrap();

@@ -197,9 +197,15 @@ pub fn accuracy(quick: bool) -> Vec<Sweep> {
     } else {
         &[1.0 / 128.0, 1.0 / 256.0]
     };
-    // The single vortex also without the sheet fit (plain M4' remeshing),
-    // whose filaments stop thinning at about 3 h.
-    let variants: [(&str, &str); 2] = [("fast_marching", ""), ("plain_m4", "sheet_fit = false\n")];
+    // The single vortex also without the escaped markers (the grid drops
+    // the tail where it thins under a cell) and without the sheet fit
+    // either (plain M4' remeshing, whose filaments stop thinning at about
+    // 3 h).
+    let variants: [(&str, &str); 3] = [
+        ("markers", ""),
+        ("no_markers", "markers = false\n"),
+        ("plain_m4", "sheet_fit = false\nmarkers = false\n"),
+    ];
     for (case, preset, hs, end, variants) in [
         ("zalesak_disk", "zalesak_disk", zalesak, 1.0, &variants[..1]),
         (

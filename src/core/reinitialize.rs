@@ -700,7 +700,14 @@ impl Reinitializer {
                         continue;
                     }
                     let dist = if keep.is_some() {
-                        p.abs()
+                        // A node next to a sign change lies within a cell
+                        // of the interface; a larger value (a node the
+                        // caller marked far) takes the crossings' estimate.
+                        if p.abs() <= h {
+                            p.abs()
+                        } else {
+                            1.0 / inv2.sqrt()
+                        }
                     } else if normalised {
                         let mut g2 = 0.0;
                         for a in 0..dims {
@@ -839,6 +846,42 @@ mod tests {
             eprintln!(
                 "{}: interface shift / h at n = 65, 129, 257: {shifts:?}",
                 method.name()
+            );
+        }
+    }
+
+    /// With the interface values kept, a node next to a sign change that
+    /// the caller marked far (`|phi| > h`) takes its crossings' distance
+    /// instead: otherwise the march grows a hole of far values from it.
+    #[test]
+    fn kept_interface_nodes_marked_far_take_their_crossings() {
+        let (n, c, r) = (129, [0.5, 0.5], 0.27);
+        let h = 1.0 / (n - 1) as f64;
+        let band = 8.0 * h;
+        let exact = |k: usize| {
+            let (x, y) = ((k % n) as f64 * h, (k / n) as f64 * h);
+            (x - c[0]).hypot(y - c[1]) - r
+        };
+        let mut phi: Vec<f64> = (0..n * n).map(exact).collect();
+        // An outside node next to the interface, marked far.
+        let k = (0..n * n)
+            .find(|&k| exact(k) > 0.3 * h && exact(k) < 0.7 * h)
+            .unwrap();
+        phi[k] = band;
+        let mut re = Reinitializer::new();
+        let init = InterfaceInit::Keep { tube: 0.0 };
+        for method in [ReinitMethod::FastMarching, ReinitMethod::FastSweeping] {
+            let mut p = phi.clone();
+            re.run_with(method, init, [n, n, 1], h, band, &mut p);
+            let worst = (0..n * n)
+                .filter(|&j| exact(j).abs() < band - 2.0 * h)
+                .map(|j| (p[j] - exact(j)).abs())
+                .fold(0.0, f64::max);
+            assert!(
+                worst < 0.5 * h,
+                "{}: largest distance error {:.3} h",
+                method.name(),
+                worst / h
             );
         }
     }

@@ -16,9 +16,13 @@
 //!    interface nodes whose stencil reaches across a medial axis (thin
 //!    filaments) are refitted from their own sheet's particles
 //!    ([`sheet_fit`], `method.sheet_fit`, on by default in 2D);
-//! 4. reinitialisation (every `reinit_every` steps) to a signed distance on
+//! 4. (2D transport by default, `method.markers`) the escaped-marker
+//!    correction of Enright et al. 2002 ([`enright_markers`]): markers that
+//!    are never remeshed hold what the grid cannot (filaments under a cell
+//!    wide) and give it back when the flow thickens them again;
+//! 5. reinitialisation (every `reinit_every` steps) to a signed distance on
 //!    the band, which refills the band nodes the remeshing left unsupported;
-//! 5. new particles at the nodes with `|phi| < band h`.
+//! 6. new particles at the nodes with `|phi| < band h`.
 //!
 //! A band too thin for the displacement of one step leaves interface nodes
 //! unsupported: [`Solver::check`] reports `band_too_thin`. Without
@@ -40,8 +44,10 @@ use crate::core::integrators::{Integrator, LowStorageRk};
 use crate::core::interpolation::{m2p_2d, Boundary, P2m};
 use crate::core::reinitialize::{InterfaceInit, ReinitMethod, Reinitializer};
 use crate::scene::{Bound, Errors, Scene, SceneError, TableReader};
+use enright_markers::Markers;
 use sheet_fit::{Particles, SheetFit};
 
+mod enright_markers;
 mod sheet_fit;
 
 /// Presets of `levelset2d`.
@@ -181,6 +187,11 @@ pub struct LevelSetConfig {
     /// One-sided refit of the interface nodes whose stencil crosses a
     /// medial axis ([`sheet_fit`]).
     sheet_fit: bool,
+    /// Escaped-marker correction ([`enright_markers`]): markers per cell,
+    /// `None` when off.
+    markers: Option<usize>,
+    /// Steps between reseedings of the markers.
+    reseed_every: u64,
     fields: Vec<String>,
 }
 
@@ -367,6 +378,17 @@ impl LevelSetConfig {
         // Off by default in 3D: on the Enright sphere at h = 1/64 the refit
         // loses more volume than plain M4' (see `sheet_fit`).
         let sheet_fit = m.bool("sheet_fit", dim == 2);
+        // On by default for transport in 2D; in 3D they cost 8x the step
+        // (Enright sphere at h = 1/64), so they are asked for.
+        let markers_on = m.bool("markers", dim == 2 && b == 0.0);
+        let per_cell = m.usize("markers_per_cell", if dim == 2 { 16 } else { 32 }, 1, 1000);
+        let reseed_every = m.usize("reseed_every", 20, 1, 100_000) as u64;
+        if markers_on && b > 0.0 {
+            m.error(
+                "markers",
+                "markers are material; they cannot follow curvature flow (params.b > 0)",
+            );
+        }
         m.finish();
         let fields = select_fields(
             scene.output.fields.as_ref(),
@@ -398,6 +420,8 @@ impl LevelSetConfig {
                 curvature_cfl,
                 integrator: scene.time.integrator,
                 sheet_fit,
+                markers: markers_on.then_some(per_cell),
+                reseed_every,
                 fields,
             }
         });
@@ -473,11 +497,23 @@ impl Configured for LevelSetConfig {
             .count();
         // Positions, phi, two RK registers per coordinate, node index.
         let per = (3 * self.dim + 2) as u64 * 8;
-        // Grid: phi, deposit, support, 4 geometry fields, status.
-        let grid = (n[0] * n[1] * n[2]) as u64 * 8 * 9;
+        // Grid: phi, deposit, support, 4 geometry fields, status; with
+        // markers, their two correction candidates and flag.
+        let nodes = (n[0] * n[1] * n[2]) as u64;
+        let mut bytes = particles as u64 * per + nodes * 8 * 9;
+        if let Some(per_cell) = self.markers {
+            // About one cell per node within the seeding band; positions,
+            // two RK registers per coordinate, sign, radius, sample.
+            let w = enright_markers::BAND_MAX * self.h;
+            let cells = (0..n[0] * n[1] * n[2])
+                .into_par_iter()
+                .filter(|&i| self.shape.phi(self.node(n, i)).abs() < w)
+                .count() as u64;
+            bytes += cells * per_cell as u64 * (3 * self.dim as u64 + 3) * 8 + nodes * 17;
+        }
         Estimate {
             particles,
-            state_bytes: particles as u64 * per + grid,
+            state_bytes: bytes,
         }
     }
 
@@ -535,6 +571,12 @@ pub struct LevelSet {
     reinit: Reinitializer,
     rk2: LowStorageRk<2>,
     rk3: LowStorageRk<3>,
+    /// Escaped-marker correction, when on, with its integrators.
+    markers: Option<Markers>,
+    marker_rk2: LowStorageRk<2>,
+    marker_rk3: LowStorageRk<3>,
+    /// Markers that escaped in the last step.
+    escaped: usize,
     flow2: Option<Box<dyn Flow2d>>,
     flow3: Option<EnrightDeformation>,
     grad_max: f64,
@@ -543,6 +585,8 @@ pub struct LevelSet {
     area0: f64,
     /// Interface nodes left without full support by the last remeshing.
     unsupported_interface: usize,
+    /// The lowest-index node among them (`usize::MAX` when none).
+    first_unsupported: usize,
     geometry_valid: bool,
 }
 
@@ -580,6 +624,10 @@ impl LevelSet {
         let mut s = LevelSet {
             rk2: LowStorageRk::new(config.integrator),
             rk3: LowStorageRk::new(config.integrator),
+            markers: None,
+            marker_rk2: LowStorageRk::new(config.integrator),
+            marker_rk3: LowStorageRk::new(config.integrator),
+            escaped: 0,
             n,
             t: 0.0,
             steps: 0,
@@ -610,11 +658,15 @@ impl LevelSet {
             last_dt: 0.0,
             area0: 0.0,
             unsupported_interface: 0,
+            first_unsupported: usize::MAX,
             geometry_valid: false,
             config,
         };
         if !s.config.shape.is_distance() {
             s.reinitialise(ReinitMethod::FastMarching, InterfaceInit::Crossings);
+        }
+        if let Some(per_cell) = s.config.markers {
+            s.markers = Some(Markers::new(&s.marker_grid(), &s.phi, per_cell));
         }
         s.emit();
         s.area0 = s.area();
@@ -631,6 +683,55 @@ impl LevelSet {
             ny: self.n[1],
             nz: self.n[2],
             values: &self.phi,
+        }
+    }
+
+    /// The node grid as the markers see it.
+    fn marker_grid(&self) -> enright_markers::Grid {
+        let d = &self.config.domain;
+        enright_markers::Grid {
+            n: self.n,
+            origin: [d[0], d[2], d[4]],
+            h: self.config.h,
+            dim: self.config.dim,
+        }
+    }
+
+    /// Moves the markers over `[t0, t0 + dt]` with the particles' flow.
+    fn move_markers(&mut self, t0: f64, dt: f64) {
+        let Some(mut m) = self.markers.take() else {
+            return;
+        };
+        if self.config.dim == 2 {
+            let mut state = [std::mem::take(&mut m.pos[0]), std::mem::take(&mut m.pos[1])];
+            let mut rk = std::mem::replace(
+                &mut self.marker_rk2,
+                LowStorageRk::new(self.config.integrator),
+            );
+            rk.step(t0, dt, &mut state, |t, pos, out| self.velocity(t, pos, out));
+            self.marker_rk2 = rk;
+            let [x, y] = state;
+            m.pos[0] = x;
+            m.pos[1] = y;
+        } else {
+            let mut state = std::mem::take(&mut m.pos);
+            let mut rk = std::mem::replace(
+                &mut self.marker_rk3,
+                LowStorageRk::new(self.config.integrator),
+            );
+            rk.step(t0, dt, &mut state, |t, pos, out| self.velocity(t, pos, out));
+            self.marker_rk3 = rk;
+            m.pos = state;
+        }
+        self.markers = Some(m);
+    }
+
+    /// Applies the escaped markers' correction to the grid.
+    fn correct_with_markers(&mut self) {
+        let grid = self.marker_grid();
+        if let Some(m) = self.markers.as_mut() {
+            self.escaped = m.correct(&grid, &mut self.phi);
+            self.geometry_valid = false;
         }
     }
 
@@ -809,7 +910,7 @@ impl LevelSet {
         let strides = [1, n[0], n[0] * n[1]];
         let dims = self.config.dim;
         let phi = &self.phi;
-        self.unsupported_interface = (0..len)
+        let unsupported = (0..len)
             .into_par_iter()
             .filter(|&i| {
                 (0..dims).any(|a| {
@@ -821,7 +922,13 @@ impl LevelSet {
                     }
                 })
             })
-            .count();
+            .fold(
+                || (0, usize::MAX),
+                |(count, first), i| (count + 1, first.min(i)),
+            )
+            .reduce(|| (0, usize::MAX), |a, b| (a.0 + b.0, a.1.min(b.1)));
+        self.unsupported_interface = unsupported.0;
+        self.first_unsupported = unsupported.1;
         self.geometry_valid = false;
     }
 
@@ -1037,13 +1144,15 @@ impl LevelSet {
             let [o0, o1] = out else {
                 unreachable!("2 components")
             };
+            // u = f(t) U(x, y): the time factor once per call.
+            let k = f.factor(t);
             o0.par_iter_mut()
                 .zip(o1.par_iter_mut())
                 .zip(pos[0].par_iter().zip(pos[1].par_iter()))
                 .for_each(|((u, v), (&x, &y))| {
-                    let (a, b) = f.velocity(x, y, t);
-                    *u += a;
-                    *v += b;
+                    let (a, b) = f.pattern(x, y);
+                    *u += k * a;
+                    *v += k * b;
                 });
         }
         if let Some(f) = &self.flow3 {
@@ -1115,11 +1224,24 @@ impl Solver for LevelSet {
         }
         // Largest particle speed at the start of the step, for the CFL report.
         self.max_speed = self.max_particle_speed(t0);
+        self.move_markers(t0, dt);
         self.remesh();
         self.steps += 1;
+        // Enright et al. correct again after the reinitialisation; here that
+        // second pass leaves its nodes' neighbours un-reinitialised, holes
+        // in the next band (band_too_thin at h = 1/128 on the single
+        // vortex), so the markers correct once, before it.
+        self.correct_with_markers();
         if let Some(method) = self.config.reinit {
             if self.steps.is_multiple_of(self.config.reinit_every as u64) {
                 self.reinitialise(method, self.config.interface_init);
+            }
+        }
+        let grid = self.marker_grid();
+        if let Some(m) = self.markers.as_mut() {
+            m.adjust_radii(&grid, &self.phi);
+            if self.steps.is_multiple_of(self.config.reseed_every) {
+                m.reseed(&grid, &self.phi);
             }
         }
         self.emit();
@@ -1203,6 +1325,11 @@ impl Solver for LevelSet {
                 self.unsupported_interface as u64,
             )
             .count("refitted_nodes", self.refitted as u64)
+            .count(
+                "n_markers",
+                self.markers.as_ref().map_or(0, |m| m.len() as u64),
+            )
+            .count("escaped_markers", self.escaped as u64)
             .text(
                 "reinit",
                 self.config.reinit.map_or("none", ReinitMethod::name),
@@ -1235,10 +1362,12 @@ impl Solver for LevelSet {
             });
         }
         if self.unsupported_interface > 0 {
+            let at = self.config.node(self.n, self.first_unsupported);
+            let at = &at[..self.config.dim];
             return Err(Failure {
                 check: "band_too_thin",
                 detail: format!(
-                    "{} interface nodes without full M4' support after remeshing at t = {t:.6} (band {} cells, cfl {:.2}{})",
+                    "{} interface nodes without full M4' support after remeshing at t = {t:.6}, the first at {at:.4?} (band {} cells, cfl {:.2}{})",
                     self.unsupported_interface,
                     self.config.band,
                     self.last_dt * self.max_speed / self.config.h,

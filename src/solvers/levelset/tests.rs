@@ -88,7 +88,7 @@ fn thin_ring_area_change(sheet_fit: bool) -> (f64, u64) {
     let mut s = build(
         "levelset2d",
         "zalesak_disk",
-        &format!("[resolution]\nh = {h}\n[method]\nsheet_fit = {sheet_fit}\n[time]\nend = 0.25"),
+        &format!("[resolution]\nh = {h}\n[method]\nsheet_fit = {sheet_fit}\nmarkers = false\n[time]\nend = 0.25"),
     );
     let (r0, w) = (0.12, 2.5 * h);
     let n = s.n;
@@ -131,13 +131,14 @@ fn a_thin_ring_keeps_its_width_with_the_sheet_fit() {
     );
 }
 
-/// Runs the single vortex (T = 8) to t = 8 at spacing `h`; returns the
-/// area change, the shape error (in h), the steps and the last cfl.
-fn single_vortex_errors(h: f64) -> (f64, f64, u64, f64) {
+/// Runs the single vortex (T = 8) to t = 8 at spacing `h`, with or without
+/// the escaped markers; returns the area change, the shape error (in h),
+/// the steps and the last cfl.
+fn single_vortex_errors(h: f64, markers: bool) -> (f64, f64, u64, f64) {
     let mut s = build(
         "levelset2d",
         "single_vortex",
-        &format!("[resolution]\nh = {h}\n[time]\nend = 8.0"),
+        &format!("[resolution]\nh = {h}\n[method]\nmarkers = {markers}\n[time]\nend = 8.0"),
     );
     let (outcome, d, steps) = run_to(&mut s, 8.0);
     assert_eq!(outcome, Outcome::Completed, "{d:?}");
@@ -147,47 +148,55 @@ fn single_vortex_errors(h: f64) -> (f64, f64, u64, f64) {
         d.get("cfl").unwrap(),
     );
     eprintln!(
-        "single vortex T = 8, h = {h} ({steps} steps, cfl {cfl:.2}): area change {:.3}%, shape error {shape:.4} h",
+        "single vortex T = 8, h = {h}, markers {markers} ({steps} steps, cfl {cfl:.2}): area change {:.3}%, shape error {shape:.4} h",
         100.0 * da
     );
     (da, shape, steps, cfl)
 }
 
-/// The target at h = 1/128 (|area change| <= 1%, shape error <= 1 h)
-/// is NOT met: measured -7.10% and 1.52 h (503 steps; -6.72% and 1.50 h
-/// with an earlier candidate order in the refit: rounding moves this run
-/// by about 0.4% of area), against +22.2% and
-/// 2.44 h with plain M4' remeshing (`sheet_fit = false`), where the kink of
-/// the reinitialised distance on a filament's medial axis biased the
-/// interface nodes and filaments stopped thinning at about 3 h. With the
-/// sheet fit they thin until the grid no longer resolves them (the tail of
-/// the spiral is under a cell wide at t = T/2), and that area is lost.
-/// These bounds record the measured errors and guard against regressions.
+/// The target at h = 1/128: |area change| <= 1% and shape error
+/// <= 1 h (measured -0.67% and 0.19 h, 503 steps). The escaped markers
+/// keep the spiral's tail, under a cell wide at t = T/2, and give it back
+/// on the way home.
 #[test]
-fn single_vortex_at_h_1_128_records_its_errors() {
-    let (da, shape, steps, _) = single_vortex_errors(0.0078125);
+fn single_vortex_at_h_1_128_meets_the_target() {
+    let (da, shape, steps, _) = single_vortex_errors(0.0078125, true);
     assert!(
-        da.abs() <= 0.075 && shape <= 1.6,
+        da.abs() <= 0.01 && shape <= 1.0,
         "single vortex T = 8, h = 1/128 ({steps} steps): area change {:.3}%, shape error {shape:.4} h",
         100.0 * da
     );
 }
 
-/// h = 1/256: the "better than both" (|area change| <= 1%, shape
-/// error <= 1 h) is met, measured -0.82% and 0.64 h (503 steps; +3.7% and
-/// 1.02 h with plain M4'), and it must stay better than h = 1/128 (about
-/// 10 s in the test profile).
+/// The failure the markers remove: without them the grid drops the tail
+/// where it thins under a cell (measured -7.5% and 1.52 h at h = 1/128;
+/// +22% and 2.4 h without the sheet fit either).
 #[test]
-fn single_vortex_at_h_1_256_records_its_errors() {
-    let (fine_da, fine_shape, steps, _) = single_vortex_errors(0.00390625);
+fn single_vortex_without_markers_loses_the_tail() {
+    let (da, shape, _, _) = single_vortex_errors(0.0078125, false);
+    assert!(
+        da < -0.05 && shape > 1.2,
+        "without markers: area change {:.3}%, shape error {shape:.4} h",
+        100.0 * da
+    );
+}
+
+/// h = 1/256 is better than the target and than h = 1/128: measured
+/// -0.11% and 0.188 h against -0.67% and 0.191 h, so the symmetric
+/// difference per perimeter, in length units, halves (about 20 s in the
+/// test profile).
+#[test]
+fn single_vortex_at_h_1_256_is_better_than_at_1_128() {
+    let (fine, coarse) = (0.00390625, 0.0078125);
+    let (fine_da, fine_shape, steps, _) = single_vortex_errors(fine, true);
     assert!(
         fine_da.abs() <= 0.01 && fine_shape <= 1.0,
         "single vortex T = 8, h = 1/256 ({steps} steps): area change {:.3}%, shape error {fine_shape:.4} h",
         100.0 * fine_da
     );
-    let (da, shape, _, _) = single_vortex_errors(0.0078125);
+    let (da, shape, _, _) = single_vortex_errors(coarse, true);
     assert!(
-        fine_da.abs() < da.abs() && fine_shape < shape,
+        fine_da.abs() < da.abs() && fine_shape * fine < 0.75 * shape * coarse,
         "h = 1/256 ({:.3}%, {fine_shape:.3} h) is not better than h = 1/128 ({:.3}%, {shape:.3} h)",
         100.0 * fine_da,
         100.0 * da
@@ -282,6 +291,14 @@ fn bad_params_and_methods_name_their_keys() {
     ] {
         assert!(e.names(key), "{key} missing from: {text}");
     }
+    let s = scene(
+        "levelset2d",
+        "shrinking_circle",
+        "[method]\nmarkers = true\n[time]\nend = 0.01",
+    );
+    assert!(LevelSetConfig::from_scene(&s)
+        .unwrap_err()
+        .names("method.markers"));
     let s = scene("levelset3d", "zalesak_disk", "[time]\nend = 1");
     assert!(LevelSetConfig::from_scene(&s).unwrap_err().names("preset"));
     let s = scene("levelset2d", "shrinking_circle", "[time]\nend = 1");
