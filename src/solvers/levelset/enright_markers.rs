@@ -98,43 +98,33 @@ impl Grid {
     #[inline]
     fn sample(&self, phi: &[f64], x: [f64; 3]) -> Option<(f64, [f64; 3])> {
         let (c, f) = self.locate(x)?;
-        if self.dim == 2 {
-            let i = self.node(c);
-            let nx = self.n[0];
-            let (p00, p10, p01, p11) = (phi[i], phi[i + 1], phi[i + nx], phi[i + nx + 1]);
-            let (fx, fy) = (f[0], f[1]);
+        let (nx, ny) = (self.n[0], self.n[1]);
+        let i = self.node(c);
+        let (fx, fy) = (f[0], f[1]);
+        let inv_h = 1.0 / self.h;
+        // Bilinear on the z face from node k: value and h times its x, y
+        // derivatives.
+        let face = |k: usize| {
+            let (p00, p10, p01, p11) = (phi[k], phi[k + 1], phi[k + nx], phi[k + nx + 1]);
             let (bot, top) = (p00 + fx * (p10 - p00), p01 + fx * (p11 - p01));
-            let gx = ((1.0 - fy) * (p10 - p00) + fy * (p11 - p01)) / self.h;
-            return Some((bot + fy * (top - bot), [gx, (top - bot) / self.h, 0.0]));
+            let gx = (1.0 - fy) * (p10 - p00) + fy * (p11 - p01);
+            (bot + fy * (top - bot), gx, top - bot)
+        };
+        let (v0, gx0, gy0) = face(i);
+        if self.dim == 2 {
+            return Some((v0, [gx0 * inv_h, gy0 * inv_h, 0.0]));
         }
-        let mut v = 0.0;
-        let mut g = [0.0; 3];
-        for k in 0..1usize << self.dim {
-            let p = phi[self.node(self.corner(c, k))];
-            let mut w = 1.0;
-            let mut dw = [1.0 / self.h; 3];
-            for (a, &fa) in f.iter().enumerate().take(self.dim) {
-                let upper = (k >> a) & 1 == 1;
-                let wa = if upper { fa } else { 1.0 - fa };
-                w *= wa;
-                for (b, d) in dw.iter_mut().enumerate().take(self.dim) {
-                    *d *= if b == a {
-                        if upper {
-                            1.0
-                        } else {
-                            -1.0
-                        }
-                    } else {
-                        wa
-                    };
-                }
-            }
-            v += w * p;
-            for a in 0..self.dim {
-                g[a] += dw[a] * p;
-            }
-        }
-        Some((v, g))
+        // Trilinear: the two z faces, then along z.
+        let fz = f[2];
+        let (v1, gx1, gy1) = face(i + nx * ny);
+        Some((
+            v0 + fz * (v1 - v0),
+            [
+                (gx0 + fz * (gx1 - gx0)) * inv_h,
+                (gy0 + fz * (gy1 - gy0)) * inv_h,
+                (v1 - v0) * inv_h,
+            ],
+        ))
     }
 }
 
