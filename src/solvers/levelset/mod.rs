@@ -16,7 +16,7 @@
 //!    interface nodes whose stencil reaches across a medial axis (thin
 //!    filaments) are refitted from their own sheet's particles
 //!    ([`sheet_fit`], `method.sheet_fit`, on by default in 2D);
-//! 4. (2D transport by default, `method.markers`) the escaped-marker
+//! 4. (transport, by default; `method.markers`) the escaped-marker
 //!    correction of Enright et al. 2002 ([`enright_markers`]): markers that
 //!    are never remeshed hold what the grid cannot (filaments under a cell
 //!    wide) and give it back when the flow thickens them again;
@@ -378,10 +378,13 @@ impl LevelSetConfig {
         // Off by default in 3D: on the Enright sphere at h = 1/64 the refit
         // loses more volume than plain M4' (see `sheet_fit`).
         let sheet_fit = m.bool("sheet_fit", dim == 2);
-        // On by default for transport in 2D; in 3D they cost 8x the step
-        // (Enright sphere at h = 1/64), so they are asked for.
-        let markers_on = m.bool("markers", dim == 2 && b == 0.0);
-        let per_cell = m.usize("markers_per_cell", if dim == 2 { 16 } else { 32 }, 1, 1000);
+        // On by default for transport. Per cell: 16 in 2D (Enright et
+        // al.'s number); 8 in 3D, where on the Enright sphere at h = 1/64
+        // they give -4.9% volume and 0.23 h at 2.8x the cost of a step
+        // without markers (-11.1%, 1.18 h), and 32 give -4.1%, 0.19 h at
+        // about 8x.
+        let markers_on = m.bool("markers", b == 0.0);
+        let per_cell = m.usize("markers_per_cell", if dim == 2 { 16 } else { 8 }, 1, 1000);
         let reseed_every = m.usize("reseed_every", 20, 1, 100_000) as u64;
         if markers_on && b > 0.0 {
             m.error(
