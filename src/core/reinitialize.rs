@@ -28,6 +28,8 @@ use std::sync::atomic::{AtomicU64, AtomicU8};
 
 use rayon::prelude::*;
 
+use crate::core::isa::{detected_isa, Isa};
+
 /// Which reinitialisation algorithm.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ReinitMethod {
@@ -87,6 +89,7 @@ const ENTRIES_PER_BUCKET: f64 = 2.0;
 /// Most buckets in the ring (bounds its width from below).
 const MAX_BUCKETS: f64 = 65536.0;
 
+/// Zero, so that eight FAR statuses read as one zero word.
 const FAR: u8 = 0;
 const TRIAL: u8 = 1;
 const KNOWN: u8 = 2;
@@ -538,14 +541,11 @@ impl Reinitializer {
             // The march writes the band into `phi` in place, so the nodes
             // it does not reach must hold `sign * band` already: one
             // branch-free pass (vectorised).
+            let isa = detected_isa();
             let status = plain_status(&mut self.status[..len]);
             phi.par_chunks_mut(4096)
                 .zip(status.par_chunks(4096))
-                .for_each(|(p, s)| {
-                    for (p, &s) in p.iter_mut().zip(s) {
-                        *p = if s == FAR { band.copysign(*p) } else { *p };
-                    }
-                });
+                .for_each(|(p, s)| fill_far_with(isa, p, s, band));
         }
         let phi = as_atomic(phi);
         let field = Field {
@@ -597,8 +597,9 @@ impl Reinitializer {
     /// Stage 1: interface distances from the axis crossings, FAR elsewhere
     /// (their distance left unset); collects the frozen nodes in `seeds`.
     /// Parallel over grid rows. Cost: per row, one branch-free pass that
-    /// tests the `2 d` axis neighbours' signs (vectorised), then the
-    /// crossings at the nodes it flags only.
+    /// tests the `2 d` axis neighbours' signs (vectorised, with the widest
+    /// instruction set the CPU has), then the crossings at the nodes it
+    /// flags only (the others passed over eight at a time).
     fn initialise(
         &mut self,
         shape: Shape,
@@ -613,6 +614,7 @@ impl Reinitializer {
         let [_, sy, sz] = shape.stride;
         // Below this |phi| a node is kept (0: none).
         let tube = keep.unwrap_or(0.0);
+        let isa = detected_isa();
         self.seeded_rows.resize(len / nx, false);
         self.dist[..len]
             .par_chunks(nx)
@@ -635,94 +637,92 @@ impl Reinitializer {
                     // the rest for the crossings below.
                     let m = nx - 2;
                     let row_at = |off: usize| &phi[off + 1..off + 1 + m];
-                    let (l, c, r) = (&phi[base..base + m], row_at(base), row_at(base + 1));
-                    let (u, d) = (row_at(base - sy), row_at(base + sy));
-                    let (zu, zd) = if dims == 3 {
-                        (row_at(base - sz), row_at(base + sz))
-                    } else {
-                        (c, c)
+                    let stencil = RowStencil {
+                        c: row_at(base),
+                        l: &phi[base..base + m],
+                        r: row_at(base + 1),
+                        u: row_at(base - sy),
+                        d: row_at(base + sy),
+                        z: (dims == 3).then(|| (row_at(base - sz), row_at(base + sz))),
                     };
-                    let st = &mut status[1..nx - 1];
-                    for x in 0..m {
-                        let p = c[x];
-                        let same = |q: f64| p * q > 0.0;
-                        let plain = same(l[x])
-                            & same(r[x])
-                            & same(u[x])
-                            & same(d[x])
-                            & same(zu[x])
-                            & same(zd[x])
-                            & (p.abs() >= tube);
-                        st[x] = if plain { FAR } else { TRIAL };
-                    }
+                    classify_row_with(isa, &stencil, tube, &mut status[1..nx - 1]);
                     status[0] = TRIAL;
                     status[nx - 1] = TRIAL;
                 } else {
                     status.fill(TRIAL);
                 }
-                for x in 0..nx {
-                    if status[x] == FAR {
+                // The crossings at the TRIAL nodes, eight FAR ones skipped
+                // at a time (one word compared).
+                for start in (0..nx).step_by(8) {
+                    let end = nx.min(start + 8);
+                    let word = &status[start..end];
+                    if word.len() == 8 && u64::from_ne_bytes(word.try_into().unwrap()) == 0 {
                         continue;
                     }
-                    let i = base + x;
-                    let c = [x, c0[1], c0[2]];
-                    let p = phi[i];
-                    let mut set = |v: f64, st: u8| {
-                        dist[x].store(v.to_bits(), Relaxed);
-                        status[x] = st;
-                    };
-                    if p == 0.0 {
-                        set(0.0, KNOWN);
-                        *seeded = true;
-                        continue;
-                    }
-                    if p.abs() < tube {
-                        set(p.abs(), KNOWN);
-                        *seeded = true;
-                        continue;
-                    }
-                    let mut inv2 = 0.0;
-                    for a in 0..dims {
-                        let mut da = f64::INFINITY;
-                        for j in shape.neighbours_at(i, c, a).into_iter().flatten() {
-                            let q = phi[j];
-                            if p * q < 0.0 || q == 0.0 {
-                                da = da.min(h * p / (p - q));
+                    for x in start..end {
+                        if status[x] == FAR {
+                            continue;
+                        }
+                        let i = base + x;
+                        let c = [x, c0[1], c0[2]];
+                        let p = phi[i];
+                        let mut set = |v: f64, st: u8| {
+                            dist[x].store(v.to_bits(), Relaxed);
+                            status[x] = st;
+                        };
+                        if p == 0.0 {
+                            set(0.0, KNOWN);
+                            *seeded = true;
+                            continue;
+                        }
+                        if p.abs() < tube {
+                            set(p.abs(), KNOWN);
+                            *seeded = true;
+                            continue;
+                        }
+                        let mut inv2 = 0.0;
+                        for a in 0..dims {
+                            let mut da = f64::INFINITY;
+                            for j in shape.neighbours_at(i, c, a).into_iter().flatten() {
+                                let q = phi[j];
+                                if p * q < 0.0 || q == 0.0 {
+                                    da = da.min(h * p / (p - q));
+                                }
+                            }
+                            if da.is_finite() {
+                                let da = da.max(1e-12 * h);
+                                inv2 += 1.0 / (da * da);
                             }
                         }
-                        if da.is_finite() {
-                            let da = da.max(1e-12 * h);
-                            inv2 += 1.0 / (da * da);
+                        if inv2 == 0.0 {
+                            status[x] = FAR;
+                            continue;
                         }
-                    }
-                    if inv2 == 0.0 {
-                        status[x] = FAR;
-                        continue;
-                    }
-                    let dist = if keep.is_some() {
-                        p.abs()
-                    } else if normalised {
-                        let mut g2 = 0.0;
-                        for a in 0..dims {
-                            let [lo, hi] = shape.neighbours_at(i, c, a);
-                            let (l, u) = (lo.map_or(p, |j| phi[j]), hi.map_or(p, |j| phi[j]));
-                            let span = if lo.is_some() && hi.is_some() {
-                                2.0 * h
+                        let dist = if keep.is_some() {
+                            p.abs()
+                        } else if normalised {
+                            let mut g2 = 0.0;
+                            for a in 0..dims {
+                                let [lo, hi] = shape.neighbours_at(i, c, a);
+                                let (l, u) = (lo.map_or(p, |j| phi[j]), hi.map_or(p, |j| phi[j]));
+                                let span = if lo.is_some() && hi.is_some() {
+                                    2.0 * h
+                                } else {
+                                    h
+                                };
+                                g2 += ((u - l) / span).powi(2);
+                            }
+                            if g2 > 0.0 {
+                                p.abs() / g2.sqrt()
                             } else {
-                                h
-                            };
-                            g2 += ((u - l) / span).powi(2);
-                        }
-                        if g2 > 0.0 {
-                            p.abs() / g2.sqrt()
+                                1.0 / inv2.sqrt()
+                            }
                         } else {
                             1.0 / inv2.sqrt()
-                        }
-                    } else {
-                        1.0 / inv2.sqrt()
-                    };
-                    set(dist, KNOWN);
-                    *seeded = true;
+                        };
+                        set(dist, KNOWN);
+                        *seeded = true;
+                    }
                 }
             });
         // The frozen nodes, from the rows that may hold one.
@@ -737,6 +737,136 @@ impl Reinitializer {
                 }),
         );
         self.seeds.len()
+    }
+}
+
+/// The axis neighbours of one grid row's interior nodes, for
+/// [`classify_row`]: `c` the nodes' values; `l`, `r` along x; `u`, `d`
+/// along y; `z` the pair along z (3D only). All of the same length.
+struct RowStencil<'a> {
+    c: &'a [f64],
+    l: &'a [f64],
+    r: &'a [f64],
+    u: &'a [f64],
+    d: &'a [f64],
+    z: Option<(&'a [f64], &'a [f64])>,
+}
+
+/// The interface pass's first test on a row's interior nodes: FAR where
+/// every axis neighbour is strictly of the node's sign and `|phi| >= tube`
+/// (the node is neither an interface node nor kept), TRIAL marks the rest
+/// for the crossings. Branch-free (vectorised).
+#[inline(always)]
+fn classify_row(s: &RowStencil, tube: f64, st: &mut [u8]) {
+    // Plain loops over equal-length slices (no closures, which would not
+    // take the caller's instruction set).
+    let m = st.len();
+    let (c, l, r, u, d) = (&s.c[..m], &s.l[..m], &s.r[..m], &s.u[..m], &s.d[..m]);
+    match s.z {
+        Some((zu, zd)) => {
+            let (zu, zd) = (&zu[..m], &zd[..m]);
+            for x in 0..m {
+                let p = c[x];
+                let plain = (p * l[x] > 0.0)
+                    & (p * r[x] > 0.0)
+                    & (p * u[x] > 0.0)
+                    & (p * d[x] > 0.0)
+                    & (p * zu[x] > 0.0)
+                    & (p * zd[x] > 0.0)
+                    & (p.abs() >= tube);
+                st[x] = if plain { FAR } else { TRIAL };
+            }
+        }
+        None => {
+            for x in 0..m {
+                let p = c[x];
+                let plain = (p * l[x] > 0.0)
+                    & (p * r[x] > 0.0)
+                    & (p * u[x] > 0.0)
+                    & (p * d[x] > 0.0)
+                    & (p.abs() >= tube);
+                st[x] = if plain { FAR } else { TRIAL };
+            }
+        }
+    }
+}
+
+/// [`classify_row`] compiled for AVX2.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn classify_row_avx2(s: &RowStencil, tube: f64, st: &mut [u8]) {
+    classify_row(s, tube, st)
+}
+
+/// [`classify_row`] compiled for AVX-512.
+///
+/// # Safety
+/// The CPU must support AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn classify_row_avx512(s: &RowStencil, tube: f64, st: &mut [u8]) {
+    classify_row(s, tube, st)
+}
+
+/// [`classify_row`] with the instruction set `isa` (from [`detected_isa`]);
+/// the results do not depend on it (comparisons only).
+#[inline]
+fn classify_row_with(isa: Isa, s: &RowStencil, tube: f64, st: &mut [u8]) {
+    match isa {
+        // SAFETY: `isa` was detected at run time.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { classify_row_avx512(s, tube, st) },
+        // SAFETY: as above.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { classify_row_avx2(s, tube, st) },
+        _ => classify_row(s, tube, st),
+    }
+}
+
+/// `phi <- sign(phi) band` at the FAR nodes, `phi` unchanged elsewhere
+/// (the nodes the march does not reach). Branch-free (vectorised).
+#[inline(always)]
+fn fill_far(phi: &mut [f64], status: &[u8], band: f64) {
+    for (p, &s) in phi.iter_mut().zip(status) {
+        *p = if s == FAR { band.copysign(*p) } else { *p };
+    }
+}
+
+/// [`fill_far`] compiled for AVX2.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn fill_far_avx2(phi: &mut [f64], status: &[u8], band: f64) {
+    fill_far(phi, status, band)
+}
+
+/// [`fill_far`] compiled for AVX-512.
+///
+/// # Safety
+/// The CPU must support AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn fill_far_avx512(phi: &mut [f64], status: &[u8], band: f64) {
+    fill_far(phi, status, band)
+}
+
+/// [`fill_far`] with the instruction set `isa` (from [`detected_isa`]);
+/// the results do not depend on it (selections only).
+#[inline]
+fn fill_far_with(isa: Isa, phi: &mut [f64], status: &[u8], band: f64) {
+    match isa {
+        // SAFETY: `isa` was detected at run time.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { fill_far_avx512(phi, status, band) },
+        // SAFETY: as above.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { fill_far_avx2(phi, status, band) },
+        _ => fill_far(phi, status, band),
     }
 }
 
