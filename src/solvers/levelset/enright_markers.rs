@@ -168,6 +168,7 @@ impl Markers {
             flag: vec![false; len],
             count: vec![0; grid.cells()],
         };
+        m.sample_all(grid, phi);
         m.reseed(grid, phi);
         m
     }
@@ -245,9 +246,11 @@ impl Markers {
         self.escaped.len()
     }
 
-    /// Sets every marker on its own side to `r = clamp(s phi, r_min,
-    /// r_max)`; escaped markers keep their radius. Parallel.
-    pub fn adjust_radii(&mut self, grid: &Grid, phi: &[f64]) {
+    /// After a step's reinitialisation: sets every marker on its own side
+    /// to `r = clamp(s phi, r_min, r_max)` (escaped markers keep their
+    /// radius), parallel; then, with `reseed`, [`Markers::reseed`]s from
+    /// the same samples.
+    pub fn update(&mut self, grid: &Grid, phi: &[f64], reseed: bool) {
         self.sample_all(grid, phi);
         let (lo, hi) = (R_MIN * grid.h, R_MAX * grid.h);
         let (at, sign) = (&self.at, &self.sign);
@@ -257,14 +260,17 @@ impl Markers {
                 *r = d.clamp(lo, hi);
             }
         });
+        if reseed {
+            self.reseed(grid, phi);
+        }
     }
 
     /// Drops the markers outside the grid or farther than `BAND_MAX + 1`
     /// cells from the interface, then fills every cell within `BAND_MAX`
-    /// cells of it up to `per_cell` markers.
-    pub fn reseed(&mut self, grid: &Grid, phi: &[f64]) {
+    /// cells of it up to `per_cell` markers. `at` must hold the samples of
+    /// `phi` ([`Markers::sample_all`]).
+    fn reseed(&mut self, grid: &Grid, phi: &[f64]) {
         let h = grid.h;
-        self.sample_all(grid, phi);
         let three = grid.dim == 3;
         let keep_within = (BAND_MAX + 1.0) * h;
         // Compact in place, counting the kept markers per cell.

@@ -493,11 +493,16 @@ impl Configured for LevelSetConfig {
 
     fn estimate(&self) -> Estimate {
         let n = self.nodes();
-        let w = self.band * self.h;
-        let particles = (0..n[0] * n[1] * n[2])
+        // Nodes in the particle band and, for the markers, cells (about
+        // one per node) in their seeding band: one pass.
+        let (w, wm) = (self.band * self.h, enright_markers::BAND_MAX * self.h);
+        let (particles, cells) = (0..n[0] * n[1] * n[2])
             .into_par_iter()
-            .filter(|&i| self.shape.phi(self.node(n, i)).abs() < w)
-            .count();
+            .map(|i| {
+                let d = self.shape.phi(self.node(n, i)).abs();
+                (usize::from(d < w), u64::from(d < wm))
+            })
+            .reduce(|| (0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
         // Positions, phi, two RK registers per coordinate, node index.
         let per = (3 * self.dim + 2) as u64 * 8;
         // Grid: phi, deposit, support, 4 geometry fields, status; with
@@ -505,13 +510,8 @@ impl Configured for LevelSetConfig {
         let nodes = (n[0] * n[1] * n[2]) as u64;
         let mut bytes = particles as u64 * per + nodes * 8 * 9;
         if let Some(per_cell) = self.markers {
-            // About one cell per node within the seeding band; positions,
-            // two RK registers per coordinate, sign, radius, sample.
-            let w = enright_markers::BAND_MAX * self.h;
-            let cells = (0..n[0] * n[1] * n[2])
-                .into_par_iter()
-                .filter(|&i| self.shape.phi(self.node(n, i)).abs() < w)
-                .count() as u64;
+            // Positions, two RK registers per coordinate, sign, radius,
+            // sample.
             bytes += cells * per_cell as u64 * (3 * self.dim as u64 + 3) * 8 + nodes * 17;
         }
         Estimate {
@@ -522,6 +522,43 @@ impl Configured for LevelSetConfig {
 
     fn build(self: Box<Self>) -> Box<dyn Solver> {
         Box::new(LevelSet::new(*self))
+    }
+}
+
+/// The Runge-Kutta registers of one particle population, in either
+/// dimension.
+struct Pusher {
+    rk2: LowStorageRk<2>,
+    rk3: LowStorageRk<3>,
+}
+
+impl Pusher {
+    fn new(integrator: Integrator) -> Self {
+        Pusher {
+            rk2: LowStorageRk::new(integrator),
+            rk3: LowStorageRk::new(integrator),
+        }
+    }
+
+    /// Moves `pos` (`pos[2]` unused in 2D) over `[t0, t0 + dt]` with
+    /// `velocity(t, pos, out)`.
+    fn step(
+        &mut self,
+        dim: usize,
+        t0: f64,
+        dt: f64,
+        pos: &mut [Vec<f64>; 3],
+        velocity: impl Fn(f64, &[Vec<f64>], &mut [Vec<f64>]),
+    ) {
+        if dim == 2 {
+            let mut state = [std::mem::take(&mut pos[0]), std::mem::take(&mut pos[1])];
+            self.rk2
+                .step(t0, dt, &mut state, |t, p, o| velocity(t, p, o));
+            let [x, y] = state;
+            (pos[0], pos[1]) = (x, y);
+        } else {
+            self.rk3.step(t0, dt, pos, |t, p, o| velocity(t, p, o));
+        }
     }
 }
 
@@ -572,12 +609,10 @@ pub struct LevelSet {
     speed: [Vec<f64>; 3],
     p2m: P2m,
     reinit: Reinitializer,
-    rk2: LowStorageRk<2>,
-    rk3: LowStorageRk<3>,
-    /// Escaped-marker correction, when on, with its integrators.
+    pusher: Pusher,
+    /// Escaped-marker correction, when on, with its integrator.
     markers: Option<Markers>,
-    marker_rk2: LowStorageRk<2>,
-    marker_rk3: LowStorageRk<3>,
+    marker_pusher: Pusher,
     /// Markers that escaped in the last step.
     escaped: usize,
     flow2: Option<Box<dyn Flow2d>>,
@@ -625,11 +660,9 @@ impl LevelSet {
             })
             .reduce(|| 0.0, f64::max);
         let mut s = LevelSet {
-            rk2: LowStorageRk::new(config.integrator),
-            rk3: LowStorageRk::new(config.integrator),
+            pusher: Pusher::new(config.integrator),
             markers: None,
-            marker_rk2: LowStorageRk::new(config.integrator),
-            marker_rk3: LowStorageRk::new(config.integrator),
+            marker_pusher: Pusher::new(config.integrator),
             escaped: 0,
             n,
             t: 0.0,
@@ -700,33 +733,26 @@ impl LevelSet {
         }
     }
 
-    /// Moves the markers over `[t0, t0 + dt]` with the particles' flow.
-    fn move_markers(&mut self, t0: f64, dt: f64) {
-        let Some(mut m) = self.markers.take() else {
-            return;
-        };
-        if self.config.dim == 2 {
-            let mut state = [std::mem::take(&mut m.pos[0]), std::mem::take(&mut m.pos[1])];
-            let mut rk = std::mem::replace(
-                &mut self.marker_rk2,
-                LowStorageRk::new(self.config.integrator),
-            );
-            rk.step(t0, dt, &mut state, |t, pos, out| self.velocity(t, pos, out));
-            self.marker_rk2 = rk;
-            let [x, y] = state;
-            m.pos[0] = x;
-            m.pos[1] = y;
-        } else {
-            let mut state = std::mem::take(&mut m.pos);
-            let mut rk = std::mem::replace(
-                &mut self.marker_rk3,
-                LowStorageRk::new(self.config.integrator),
-            );
-            rk.step(t0, dt, &mut state, |t, pos, out| self.velocity(t, pos, out));
-            self.marker_rk3 = rk;
-            m.pos = state;
+    /// Moves `pos` over `[t0, t0 + dt]` with the particles' velocity and
+    /// the registers of `pusher`.
+    fn advance(&self, pusher: &mut Pusher, pos: &mut [Vec<f64>; 3], t0: f64, dt: f64) {
+        pusher.step(self.config.dim, t0, dt, pos, |t, p, o| {
+            self.velocity(t, p, o)
+        });
+    }
+
+    /// Moves the band particles, then the markers, over `[t0, t0 + dt]`.
+    fn move_particles(&mut self, t0: f64, dt: f64) {
+        let integrator = self.config.integrator;
+        let mut pos = std::mem::take(&mut self.pos);
+        let mut pusher = std::mem::replace(&mut self.pusher, Pusher::new(integrator));
+        self.advance(&mut pusher, &mut pos, t0, dt);
+        (self.pos, self.pusher) = (pos, pusher);
+        if let Some(mut m) = self.markers.take() {
+            let mut pusher = std::mem::replace(&mut self.marker_pusher, Pusher::new(integrator));
+            self.advance(&mut pusher, &mut m.pos, t0, dt);
+            (self.markers, self.marker_pusher) = (Some(m), pusher);
         }
-        self.markers = Some(m);
     }
 
     /// Applies the escaped markers' correction to the grid.
@@ -1205,29 +1231,9 @@ impl Solver for LevelSet {
             self.update_speed();
         }
         let t0 = self.t;
-        if self.config.dim == 2 {
-            let mut state = [
-                std::mem::take(&mut self.pos[0]),
-                std::mem::take(&mut self.pos[1]),
-            ];
-            let mut rk =
-                std::mem::replace(&mut self.rk2, LowStorageRk::new(self.config.integrator));
-            rk.step(t0, dt, &mut state, |t, pos, out| self.velocity(t, pos, out));
-            self.rk2 = rk;
-            let [x, y] = state;
-            self.pos[0] = x;
-            self.pos[1] = y;
-        } else {
-            let mut state = std::mem::take(&mut self.pos);
-            let mut rk =
-                std::mem::replace(&mut self.rk3, LowStorageRk::new(self.config.integrator));
-            rk.step(t0, dt, &mut state, |t, pos, out| self.velocity(t, pos, out));
-            self.rk3 = rk;
-            self.pos = state;
-        }
+        self.move_particles(t0, dt);
         // Largest particle speed at the start of the step, for the CFL report.
         self.max_speed = self.max_particle_speed(t0);
-        self.move_markers(t0, dt);
         self.remesh();
         self.steps += 1;
         // Enright et al. correct again after the reinitialisation; here that
@@ -1241,11 +1247,9 @@ impl Solver for LevelSet {
             }
         }
         let grid = self.marker_grid();
+        let reseed = self.steps.is_multiple_of(self.config.reseed_every);
         if let Some(m) = self.markers.as_mut() {
-            m.adjust_radii(&grid, &self.phi);
-            if self.steps.is_multiple_of(self.config.reseed_every) {
-                m.reseed(&grid, &self.phi);
-            }
+            m.update(&grid, &self.phi, reseed);
         }
         self.emit();
         self.t += dt;
