@@ -1385,22 +1385,40 @@ mod tests {
         );
     }
 
-    /// Max speed / sqrt(g H) of a tank of depth 1 at H/dx = 20, frames
-    /// every 0.25 to t = 2 from the hydrostatic start.
-    fn tank_speed_history(method: &str) -> Vec<f64> {
-        let sc = scene("sph2d", "hydrostatic_tank", 0.05, 2.0, method);
+    /// Max speed / sqrt(g H) of a tank of depth 1 at H/dx = `1 / h`, frames
+    /// every 0.25 to `end` from the hydrostatic start.
+    fn tank_speed_history(method: &str, h: f64, end: f64) -> Vec<f64> {
+        let sc = scene("sph2d", "hydrostatic_tank", h, end, method);
         let mut s = Liquid::<2>::new(LiquidConfig::<2>::from_scene(&sc).unwrap());
-        let frames = run_to(&mut s, (0..=8).map(|k| k as f64 * 0.25).collect());
+        let frames = run_to(
+            &mut s,
+            (0..=(end / 0.25).round() as usize)
+                .map(|k| k as f64 * 0.25)
+                .collect(),
+        );
         let hist: Vec<f64> = frames
             .iter()
             .map(|f| f.1.get("max_speed").unwrap() / (9.81f64).sqrt())
             .collect();
         let shown: Vec<String> = hist.iter().map(|v| format!("{v:.2e}")).collect();
         eprintln!(
-            "tank {method:?}: max speed / sqrt(gH) every 0.25: {}",
+            "tank {method:?} H/dx = {}: max speed / sqrt(gH) every 0.25: {}",
+            1.0 / h,
             shown.join(" ")
         );
         hist
+    }
+
+    /// Asserts the settling target on `hist` (frames every 0.25): below
+    /// 1e-3 sqrt(g H) from t = 0.5 on.
+    fn assert_at_rest(hist: &[f64]) {
+        for (k, v) in hist.iter().enumerate().skip(2) {
+            assert!(
+                *v < 1e-3,
+                "max speed {v:.2e} sqrt(gH) at t = {} after settling",
+                k as f64 * 0.25
+            );
+        }
     }
 
     /// The settling target: below 1e-3 sqrt(g H) in every frame
@@ -1409,19 +1427,29 @@ mod tests {
     /// was 2.8e-3 at t = 0.5 and 3.3e-3 at t = 2 while the dry walls above
     /// the surface stayed in the sums (the module doc of `wcsph`):
     /// their suction drove a pair of cells along the side walls. Past the
-    /// window a slower mode of the whole column grows (1.1e-3 at t = 2.5,
-    /// 5e-3 by t = 3.5, with or without density diffusion and shifting;
-    /// alpha = 0.05 delays it to 1.6e-3 at t = 4).
+    /// window, and sooner at finer resolution, a mode of the whole column
+    /// grows: the ignored test below.
     #[test]
     fn hydrostatic_tank_particles_stay_at_rest() {
-        let hist = tank_speed_history("");
-        for (k, v) in hist.iter().enumerate().skip(2) {
-            assert!(
-                *v < 1e-3,
-                "max speed {v:.2e} sqrt(gH) at t = {} after settling",
-                k as f64 * 0.25
-            );
-        }
+        assert_at_rest(&tank_speed_history("", 0.05, 2.0));
+    }
+
+    /// The same target over a longer window and at twice the resolution,
+    /// not met: a mode of the whole column grows from the settled state,
+    /// at about 2.2/s at H/dx = 20 (in 1e-3 sqrt(g H) every 0.25 from t =
+    /// 2.25: 0.60, 1.08, 1.89, 3.19, 4.74, 5.27, 5.06, 5.26, saturating
+    /// near 5e-3) and sooner and faster at H/dx = 40 (0.46 at t = 1, 2.01
+    /// at 1.25, 7.5 at 1.5). Measured unchanged with half the time step
+    /// and with the midpoint integrator (the semi-discrete scheme grows,
+    /// not the time stepping), with density diffusion and shifting off
+    /// (4.96e-3 at t = 4), and with the tank half or twice as wide;
+    /// Monaghan's alpha = 0.1 (default 0.02) delays it at H/dx = 40 (2.9e-3
+    /// at t = 2.75) without slowing its growth.
+    #[test]
+    #[ignore = "wcsph: a mode of the column grows past t = 2 at H/dx = 20 and past t = 1 at H/dx = 40; target 1e-3 not met there"]
+    fn hydrostatic_tank_particles_stay_at_rest_longer_and_finer() {
+        assert_at_rest(&tank_speed_history("", 0.05, 4.0));
+        assert_at_rest(&tank_speed_history("", 0.025, 2.0));
     }
 
     /// The same target for dfsph, not met: 1.1e-2 sqrt(g H) at t = 2
@@ -1431,14 +1459,7 @@ mod tests {
     #[test]
     #[ignore = "dfsph: 1.1e-2 sqrt(gH) at t = 2 (surface layers fall and the column sloshes); target 1e-3 not met"]
     fn dfsph_hydrostatic_tank_particles_stay_at_rest() {
-        let hist = tank_speed_history(DFSPH_TANK);
-        for (k, v) in hist.iter().enumerate().skip(2) {
-            assert!(
-                *v < 1e-3,
-                "max speed {v:.2e} sqrt(gH) at t = {} after settling",
-                k as f64 * 0.25
-            );
-        }
+        assert_at_rest(&tank_speed_history(DFSPH_TANK, 0.05, 2.0));
     }
 
     fn dam_history<const D: usize>(
