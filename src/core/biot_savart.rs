@@ -23,7 +23,7 @@
 //! time: AVX2 about 5.5e8-6e8 pair interactions per second for velocities,
 //! 3.7e8 with gradients; AVX-512 see the benchmark's output.
 
-use crate::core::isa::{detected_isa, madd, Isa};
+use crate::core::isa::{detected_isa, madd, run_with, Isa, IsaKernel};
 use crate::core::parallel::for_each_block;
 use std::f64::consts::PI;
 
@@ -181,45 +181,6 @@ fn velocity_block<const FUSED: bool>(
     }
 }
 
-/// [`velocity_block`] compiled for AVX2 (4 lanes instead of SSE2's 2).
-/// No FMA contraction happens (Rust does not fuse `a * b + c`), so every
-/// lane performs the same IEEE operations as the baseline build: results are
-/// bitwise identical on every x86-64 CPU.
-///
-/// # Safety
-/// The CPU must support AVX2.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn velocity_block_avx2(
-    src: &Blobs,
-    inv2s2: f64,
-    cg: f64,
-    xb: &[f64],
-    yb: &[f64],
-    au: &mut [f64],
-    av: &mut [f64],
-) {
-    velocity_block::<false>(src, inv2s2, cg, xb, yb, au, av)
-}
-
-/// [`velocity_block`] compiled for AVX-512 (8 lanes), same IEEE operations.
-///
-/// # Safety
-/// The CPU must support AVX-512F.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,fma")]
-unsafe fn velocity_block_avx512(
-    src: &Blobs,
-    inv2s2: f64,
-    cg: f64,
-    xb: &[f64],
-    yb: &[f64],
-    au: &mut [f64],
-    av: &mut [f64],
-) {
-    velocity_block::<true>(src, inv2s2, cg, xb, yb, au, av)
-}
-
 /// Velocity-and-gradient sums of one block of targets; `acc` holds
 /// `[u, v, du/dx, du/dy, dv/dx, dv/dy]`.
 #[inline(always)]
@@ -263,42 +224,56 @@ fn gradient_block<const FUSED: bool>(
     }
 }
 
-/// [`gradient_block`] compiled for AVX2 (see [`velocity_block_avx2`]).
-///
-/// # Safety
-/// The CPU must support AVX2.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn gradient_block_avx2(
-    src: &Blobs,
+/// The arguments of a [`velocity_block`] call, for [`run_with`].
+struct VelocityBlock<'a> {
+    src: &'a Blobs<'a>,
     inv2s2: f64,
     cg: f64,
-    xb: &[f64],
-    yb: &[f64],
-    acc: &mut [[f64; TARGET_BLOCK]; 6],
-) {
-    gradient_block::<false>(src, inv2s2, cg, xb, yb, acc)
+    xb: &'a [f64],
+    yb: &'a [f64],
+    au: &'a mut [f64],
+    av: &'a mut [f64],
 }
 
-/// [`gradient_block`] compiled for AVX-512 (see [`velocity_block_avx512`]).
-///
-/// # Safety
-/// The CPU must support AVX-512F.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,fma")]
-unsafe fn gradient_block_avx512(
-    src: &Blobs,
+impl IsaKernel for VelocityBlock<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn run<const FUSED: bool>(self) {
+        velocity_block::<FUSED>(
+            self.src,
+            self.inv2s2,
+            self.cg,
+            self.xb,
+            self.yb,
+            self.au,
+            self.av,
+        )
+    }
+}
+
+/// The arguments of a [`gradient_block`] call, for [`run_with`].
+struct GradientBlock<'a> {
+    src: &'a Blobs<'a>,
     inv2s2: f64,
     cg: f64,
-    xb: &[f64],
-    yb: &[f64],
-    acc: &mut [[f64; TARGET_BLOCK]; 6],
-) {
-    gradient_block::<true>(src, inv2s2, cg, xb, yb, acc)
+    xb: &'a [f64],
+    yb: &'a [f64],
+    acc: &'a mut [[f64; TARGET_BLOCK]; 6],
+}
+
+impl IsaKernel for GradientBlock<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn run<const FUSED: bool>(self) {
+        gradient_block::<FUSED>(self.src, self.inv2s2, self.cg, self.xb, self.yb, self.acc)
+    }
 }
 
 /// [`velocity_block`] with the instruction set `isa` (which must be
-/// supported: it comes from [`detected_isa`] or is `Baseline`).
+/// supported: it comes from [`detected_isa`] or is `Baseline`). AVX2 runs
+/// 4 lanes instead of SSE2's 2 with the same IEEE operations (Rust does
+/// not contract `a * b + c`), so its results are bitwise those of the
+/// baseline; AVX-512 runs 8 lanes with fused multiply-adds.
 #[inline]
 #[allow(clippy::too_many_arguments)]
 fn velocity_block_with(
@@ -311,15 +286,16 @@ fn velocity_block_with(
     au: &mut [f64],
     av: &mut [f64],
 ) {
-    match isa {
-        // SAFETY: `isa` was detected at run time.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { velocity_block_avx512(src, inv2s2, cg, xb, yb, au, av) },
-        // SAFETY: as above.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { velocity_block_avx2(src, inv2s2, cg, xb, yb, au, av) },
-        _ => velocity_block::<false>(src, inv2s2, cg, xb, yb, au, av),
-    }
+    let k = VelocityBlock {
+        src,
+        inv2s2,
+        cg,
+        xb,
+        yb,
+        au,
+        av,
+    };
+    run_with(isa, k)
 }
 
 /// [`gradient_block`] with the instruction set `isa` (see
@@ -334,15 +310,15 @@ fn gradient_block_with(
     yb: &[f64],
     acc: &mut [[f64; TARGET_BLOCK]; 6],
 ) {
-    match isa {
-        // SAFETY: `isa` was detected at run time.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { gradient_block_avx512(src, inv2s2, cg, xb, yb, acc) },
-        // SAFETY: as above.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { gradient_block_avx2(src, inv2s2, cg, xb, yb, acc) },
-        _ => gradient_block::<false>(src, inv2s2, cg, xb, yb, acc),
-    }
+    let k = GradientBlock {
+        src,
+        inv2s2,
+        cg,
+        xb,
+        yb,
+        acc,
+    };
+    run_with(isa, k)
 }
 
 /// Velocity induced by `src` at the targets `(xt, yt)` (overwrites `u`, `v`).

@@ -49,7 +49,7 @@
 //!   reports how many particles were not deposited entirely.
 
 use crate::core::grid::{min_max_finite, GridSpec1, GridSpec2, GridSpec3};
-use crate::core::isa::{detected_isa, madd, Isa};
+use crate::core::isa::{detected_isa, madd, run_with, IsaKernel};
 use crate::core::m4;
 use crate::core::parallel::for_each_block;
 use rayon::prelude::*;
@@ -674,7 +674,7 @@ impl P2m {
                     pw,
                     first,
                 };
-                deposit_run_2d_with(isa, &run, tile);
+                run_with(isa, DepositRun2d { run: &run, tile });
             },
             |t, o| fold_row(ax, t, o, scale),
         )
@@ -926,37 +926,17 @@ fn deposit_run_2d<const FUSED: bool>(run: &Run2, tile: &mut [f64]) {
     }
 }
 
-/// [`deposit_run_2d`] compiled for AVX2 (no fused multiply-adds).
-///
-/// # Safety
-/// The CPU must support AVX2.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn deposit_run_2d_avx2(run: &Run2, tile: &mut [f64]) {
-    deposit_run_2d::<false>(run, tile)
+/// The arguments of a [`deposit_run_2d`] call, for [`run_with`].
+struct DepositRun2d<'a> {
+    run: &'a Run2<'a>,
+    tile: &'a mut [f64],
 }
 
-/// [`deposit_run_2d`] compiled for AVX-512 with fused multiply-adds.
-///
-/// # Safety
-/// The CPU must support AVX-512F and FMA.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,fma")]
-unsafe fn deposit_run_2d_avx512(run: &Run2, tile: &mut [f64]) {
-    deposit_run_2d::<true>(run, tile)
-}
-
-/// [`deposit_run_2d`] with the instruction set `isa` (from [`detected_isa`]).
-#[inline]
-fn deposit_run_2d_with(isa: Isa, run: &Run2, tile: &mut [f64]) {
-    match isa {
-        // SAFETY: `isa` was detected at run time.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { deposit_run_2d_avx512(run, tile) },
-        // SAFETY: as above.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { deposit_run_2d_avx2(run, tile) },
-        _ => deposit_run_2d::<false>(run, tile),
+impl IsaKernel for DepositRun2d<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn run<const FUSED: bool>(self) {
+        deposit_run_2d::<FUSED>(self.run, self.tile)
     }
 }
 
@@ -1085,38 +1065,22 @@ fn gather_block_2d<const F: usize, const FUSED: bool>(
     }
 }
 
-/// [`gather_block_2d`] compiled for AVX2 (no fused multiply-adds).
-///
-/// # Safety
-/// The CPU must support AVX2.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn gather_block_2d_avx2<const F: usize>(
+/// The arguments of a [`gather_block_2d`] call, for [`run_with`].
+struct GatherBlock2d<'a, 'o, const F: usize> {
     ax: Axis,
     ay: Axis,
-    fields: &[&[f64]; F],
-    x: &[f64],
-    y: &[f64],
-    o: &mut [&mut [f64]; F],
-) {
-    gather_block_2d::<F, false>(ax, ay, fields, x, y, o)
+    fields: &'a [&'a [f64]; F],
+    x: &'a [f64],
+    y: &'a [f64],
+    o: &'a mut [&'o mut [f64]; F],
 }
 
-/// [`gather_block_2d`] compiled for AVX-512 with fused multiply-adds.
-///
-/// # Safety
-/// The CPU must support AVX-512F and FMA.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,fma")]
-unsafe fn gather_block_2d_avx512<const F: usize>(
-    ax: Axis,
-    ay: Axis,
-    fields: &[&[f64]; F],
-    x: &[f64],
-    y: &[f64],
-    o: &mut [&mut [f64]; F],
-) {
-    gather_block_2d::<F, true>(ax, ay, fields, x, y, o)
+impl<const F: usize> IsaKernel for GatherBlock2d<'_, '_, F> {
+    type Output = ();
+    #[inline(always)]
+    fn run<const FUSED: bool>(self) {
+        gather_block_2d::<F, FUSED>(self.ax, self.ay, self.fields, self.x, self.y, self.o)
+    }
 }
 
 /// 1D M2P: `out[p] = sum_i field[i] M4'((x_i - x_p)/h)`; nodes outside a free
@@ -1176,15 +1140,17 @@ pub fn m2p_2d<const F: usize>(
     for_each_block(outs, M2P_BLOCK, &|start, mut o: [&mut [f64]; F]| {
         let end = start + o[0].len();
         let (xb, yb) = (&x[start..end], &y[start..end]);
-        match isa {
-            // SAFETY: `isa` was detected at run time.
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => unsafe { gather_block_2d_avx512(ax, ay, &fields, xb, yb, &mut o) },
-            // SAFETY: as above.
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => unsafe { gather_block_2d_avx2(ax, ay, &fields, xb, yb, &mut o) },
-            _ => gather_block_2d::<F, false>(ax, ay, &fields, xb, yb, &mut o),
-        }
+        run_with(
+            isa,
+            GatherBlock2d {
+                ax,
+                ay,
+                fields: &fields,
+                x: xb,
+                y: yb,
+                o: &mut o,
+            },
+        );
     });
 }
 

@@ -28,7 +28,7 @@ use std::sync::atomic::{AtomicU64, AtomicU8};
 
 use rayon::prelude::*;
 
-use crate::core::isa::{detected_isa, Isa};
+use crate::core::isa::{detected_isa, run_with, IsaKernel};
 
 /// Which reinitialisation algorithm.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -545,7 +545,16 @@ impl Reinitializer {
             let status = plain_status(&mut self.status[..len]);
             phi.par_chunks_mut(4096)
                 .zip(status.par_chunks(4096))
-                .for_each(|(p, s)| fill_far_with(isa, p, s, band));
+                .for_each(|(p, s)| {
+                    run_with(
+                        isa,
+                        FillFar {
+                            phi: p,
+                            status: s,
+                            band,
+                        },
+                    )
+                });
         }
         let phi = as_atomic(phi);
         let field = Field {
@@ -645,7 +654,14 @@ impl Reinitializer {
                         d: row_at(base + sy),
                         z: (dims == 3).then(|| (row_at(base - sz), row_at(base + sz))),
                     };
-                    classify_row_with(isa, &stencil, tube, &mut status[1..nx - 1]);
+                    run_with(
+                        isa,
+                        ClassifyRow {
+                            s: &stencil,
+                            tube,
+                            st: &mut status[1..nx - 1],
+                        },
+                    );
                     status[0] = TRIAL;
                     status[nx - 1] = TRIAL;
                 } else {
@@ -799,38 +815,19 @@ fn classify_row(s: &RowStencil, tube: f64, st: &mut [u8]) {
     }
 }
 
-/// [`classify_row`] compiled for AVX2.
-///
-/// # Safety
-/// The CPU must support AVX2.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn classify_row_avx2(s: &RowStencil, tube: f64, st: &mut [u8]) {
-    classify_row(s, tube, st)
+/// The arguments of a [`classify_row`] call, for [`run_with`] (the
+/// results do not depend on the instruction set: comparisons only).
+struct ClassifyRow<'a> {
+    s: &'a RowStencil<'a>,
+    tube: f64,
+    st: &'a mut [u8],
 }
 
-/// [`classify_row`] compiled for AVX-512.
-///
-/// # Safety
-/// The CPU must support AVX-512F.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn classify_row_avx512(s: &RowStencil, tube: f64, st: &mut [u8]) {
-    classify_row(s, tube, st)
-}
-
-/// [`classify_row`] with the instruction set `isa` (from [`detected_isa`]);
-/// the results do not depend on it (comparisons only).
-#[inline]
-fn classify_row_with(isa: Isa, s: &RowStencil, tube: f64, st: &mut [u8]) {
-    match isa {
-        // SAFETY: `isa` was detected at run time.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { classify_row_avx512(s, tube, st) },
-        // SAFETY: as above.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { classify_row_avx2(s, tube, st) },
-        _ => classify_row(s, tube, st),
+impl IsaKernel for ClassifyRow<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn run<const FUSED: bool>(self) {
+        classify_row(self.s, self.tube, self.st)
     }
 }
 
@@ -843,38 +840,19 @@ fn fill_far(phi: &mut [f64], status: &[u8], band: f64) {
     }
 }
 
-/// [`fill_far`] compiled for AVX2.
-///
-/// # Safety
-/// The CPU must support AVX2.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn fill_far_avx2(phi: &mut [f64], status: &[u8], band: f64) {
-    fill_far(phi, status, band)
+/// The arguments of a [`fill_far`] call, for [`run_with`] (the results
+/// do not depend on the instruction set: selections only).
+struct FillFar<'a> {
+    phi: &'a mut [f64],
+    status: &'a [u8],
+    band: f64,
 }
 
-/// [`fill_far`] compiled for AVX-512.
-///
-/// # Safety
-/// The CPU must support AVX-512F.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn fill_far_avx512(phi: &mut [f64], status: &[u8], band: f64) {
-    fill_far(phi, status, band)
-}
-
-/// [`fill_far`] with the instruction set `isa` (from [`detected_isa`]);
-/// the results do not depend on it (selections only).
-#[inline]
-fn fill_far_with(isa: Isa, phi: &mut [f64], status: &[u8], band: f64) {
-    match isa {
-        // SAFETY: `isa` was detected at run time.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => unsafe { fill_far_avx512(phi, status, band) },
-        // SAFETY: as above.
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { fill_far_avx2(phi, status, band) },
-        _ => fill_far(phi, status, band),
+impl IsaKernel for FillFar<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn run<const FUSED: bool>(self) {
+        fill_far(self.phi, self.status, self.band)
     }
 }
 
