@@ -30,10 +30,13 @@
 //! ([`Iteration::Chebyshev`]): each update is a weighted sum of the Jacobi
 //! increment above and the previous update, the weights those of the
 //! Chebyshev polynomials on the spectral interval [`spectral_bounds`]
-//! (0.1 to 5 in 2D, 0.1 to 6 in 3D). The operator over its Jacobi
-//! diagonal has eigenvalues up to about 4 in 2D and 5 in 3D, so plain
-//! Jacobi diverges and needs the relaxation [`relaxation`] (0.5 in 2D, 0.3
-//! in 3D; [`Iteration::Jacobi`]), which leaves the smooth modes to converge
+//! (0.1 to 1.5 times the spectral radius of the operator on the kernel's
+//! lattice, [`lattice_spectral_radius`]: 0.1 to 5.0 in 2D at h/dx = 1.5,
+//! 0.1 to 6.3 in 3D at 1.3, wider for wider supports). The operator over
+//! its Jacobi diagonal has eigenvalues up to about 4 in 2D and 5 in 3D at
+//! the default ratios, so plain Jacobi diverges and needs the relaxation
+//! [`relaxation`] (`2 / hi`: 0.40 in 2D, 0.32 in 3D;
+//! [`Iteration::Jacobi`]), which leaves the smooth modes to converge
 //! slowly: on the 3D dam break at 1e4 particles the relaxed Jacobi took
 //! 19.6 density iterations per step, the Chebyshev one 5.1. Conjugate
 //! gradients on the active set were tried: the projection needs the active
@@ -94,38 +97,45 @@ use rayon::prelude::*;
 use crate::core::neighbours::{run_distances, CellList};
 use crate::core::sph_kernels::FixedKernel;
 
-/// Jacobi relaxation: `alpha_i` is the diagonal of the double-summation
-/// pressure operator, whose spectrum relative to it reaches 2 already for
-/// the `(-1/4, 0, 1/2, 0, -1/4)` stencil of the 1D analogue and exceeds it
-/// on particles: unrelaxed (the papers' 1) and at 0.8 the hydrostatic tank
-/// diverged once a solve ran past a few iterations; 0.5 converges. The 3D
-/// support holds more neighbours and a wider spectrum: the 3D dam break
-/// diverged at 0.5 and converges at 0.35 and 0.25; 0.3 is used.
-pub fn relaxation(dim: usize) -> f64 {
-    if dim <= 2 {
-        0.5
-    } else {
-        0.3
-    }
-}
+/// Safety factor of [`spectral_bounds`] over the lattice's spectral
+/// radius [`lattice_spectral_radius`]: the disorder of a flowing fluid,
+/// the walls and the free surface widen the spectrum past the lattice's.
+/// Measured with Wendland C2: 2D at h/dx = 1.5 (lattice radius 3.34)
+/// diverged at `hi` = 3 and 3.5 and converged at 4 and 5; 3D at 1.3
+/// (4.20) diverged at 4 and converged at 5 and 6. With fixed bounds (5 in
+/// 2D, 6 in 3D) the 2D tank diverged in its first step at h/dx = 2.0
+/// (radius 5.67) and 2.5 (8.78); it converges at 1.5 times the radius.
+pub const SPECTRAL_MARGIN: f64 = 1.5;
 
 /// Chebyshev interval `(lo, hi)` of the spectrum of `A / diag(A)` (the
 /// operator from `k` to the density change, over its Jacobi diagonal
 /// `1 / (rho_i alpha_i)`), on which [`Iteration::Chebyshev`] tunes its
-/// weights. A mode converges while its eigenvalue is inside `(0, hi +
-/// lo)`, so `hi` bounds the spectrum: 2D diverged at `hi` = 3 and 3.5
-/// (Jacobi at 0.8, `2 / 0.8` = 2.5, did too) and converges at 4 and 5; 3D
-/// diverged at 4 and converges at 5 and 6 (Jacobi: at 0.35, 5.7). `lo` is
-/// the smallest eigenvalue the warm-started residual excites much: in 3D at
-/// `hi` = 6 the dam break at 1e4 particles took 5.1 density iterations per
-/// step at `lo` = 0.1, 5.9 at 0.2 and 7.3 at 0.3 (5e4: 7.5, 12.1, 11.6);
-/// in 2D at `hi` = 5 the tank took 7.0 at 0.1 and 8.0 at 0.2.
-pub fn spectral_bounds(dim: usize) -> (f64, f64) {
-    if dim <= 2 {
-        (0.1, 5.0)
-    } else {
-        (0.1, 6.0)
-    }
+/// weights, for `kernel` at the lattice spacing `dx`. A mode converges
+/// while its eigenvalue is inside `(0, hi + lo)`, so `hi` bounds the
+/// spectrum: [`SPECTRAL_MARGIN`] times [`lattice_spectral_radius`] (5.0 in
+/// 2D at h/dx = 1.5, 6.3 in 3D at 1.3 with Wendland C2). `lo` is the
+/// smallest eigenvalue the warm-started residual excites much: in 3D at
+/// `hi` = 6 the dam break at 1e4 particles took 5.1 density iterations
+/// per step at `lo` = 0.1, 5.9 at 0.2 and 7.3 at 0.3 (5e4: 7.5, 12.1,
+/// 11.6); in 2D at `hi` = 5 the tank took 7.0 at 0.1 and 8.0 at 0.2.
+pub fn spectral_bounds<const D: usize>(kernel: &FixedKernel, dx: f64) -> (f64, f64) {
+    (
+        0.1,
+        SPECTRAL_MARGIN * lattice_spectral_radius::<D>(kernel, dx),
+    )
+}
+
+/// Jacobi relaxation for the spectral bound `hi` of [`spectral_bounds`]:
+/// `2 / hi`, so that every mode below `hi` converges (0.40 in 2D at h/dx
+/// = 1.5, 0.32 in 3D at 1.3). `alpha_i` is the diagonal of the
+/// double-summation pressure operator, whose spectrum relative to it
+/// reaches 2 already for the `(-1/4, 0, 1/2, 0, -1/4)` stencil of the 1D
+/// analogue and exceeds it on particles: unrelaxed (the papers' 1) and at
+/// 0.8 the 2D hydrostatic tank diverged once a solve ran past a few
+/// iterations, 0.5 converged; the 3D dam break diverged at 0.5 and
+/// converged at 0.35 and 0.25.
+pub fn relaxation(hi: f64) -> f64 {
+    2.0 / hi
 }
 
 /// Settings of the two solves (`[method]` keys of `dfsph`).
@@ -142,6 +152,8 @@ pub struct Settings {
     pub max_divergence_iterations: usize,
     /// The iteration of both solves.
     pub iteration: Iteration,
+    /// Chebyshev interval of the operator's spectrum ([`spectral_bounds`]).
+    pub spectrum: (f64, f64),
 }
 
 /// The iteration of the pressure solves.
@@ -951,14 +963,15 @@ fn iterate<const D: usize>(
     target: Target,
     (tol, min_it, max_it): (f64, usize, usize),
     mut err: f64,
-    chebyshev: bool,
+    set: &Settings,
     k: &mut [f64],
     b: &mut Buffers<D>,
     vel: &mut [Vec<f64>; D],
 ) -> (usize, f64) {
     let nf = g.nf();
     let s = target.scale(dt);
-    let (lo, hi) = spectral_bounds(D);
+    let chebyshev = set.iteration == Iteration::Chebyshev;
+    let (lo, hi) = set.spectrum;
     let (theta, delta) = (0.5 * (hi + lo), 0.5 * (hi - lo));
     let sigma = theta / delta;
     let mut rho_k = 1.0 / sigma;
@@ -967,7 +980,7 @@ fn iterate<const D: usize>(
         // Weights of the residual's Jacobi increment and of the previous
         // increment.
         let (w_res, w_prev) = if !chebyshev {
-            (relaxation(D), 0.0)
+            (relaxation(hi), 0.0)
         } else if it == 0 {
             (1.0 / theta, 0.0)
         } else {
@@ -1061,8 +1074,7 @@ fn solve<const D: usize>(
     }
     let mut k = std::mem::take(target.kappa(b));
     let err = warm_start(g, ph, rho, dt, target, &mut k, b, vel);
-    let chebyshev = set.iteration == Iteration::Chebyshev;
-    let out = iterate(g, ph, rho, dt, target, stop, err, chebyshev, &mut k, b, vel);
+    let out = iterate(g, ph, rho, dt, target, stop, err, set, &mut k, b, vel);
     *target.kappa(b) = k;
     out
 }
@@ -1141,43 +1153,193 @@ pub fn non_pressure<const D: usize>(
         .sqrt()
 }
 
+/// Calls `f` with the offset of every node of the lattice of spacing `dx`
+/// strictly inside the support of `kernel` around the origin, the origin
+/// excluded.
+fn for_lattice_neighbours<const D: usize>(
+    kernel: &FixedKernel,
+    dx: f64,
+    mut f: impl FnMut([f64; D]),
+) {
+    let n = (kernel.radius() / dx).ceil() as i64;
+    let span = 2 * n + 1;
+    let r2max = kernel.radius() * kernel.radius();
+    for m in 0..span.pow(D as u32) {
+        let mut mm = m;
+        let x: [f64; D] = std::array::from_fn(|_| {
+            let k = mm % span - n;
+            mm /= span;
+            k as f64 * dx
+        });
+        let r2: f64 = x.iter().map(|v| v * v).sum();
+        if r2 > 0.0 && r2 < r2max {
+            f(x);
+        }
+    }
+}
+
 /// `W(0) + sum W(|x|)` over the lattice nodes of spacing `dx` around the
 /// origin: the summation density of a full lattice, over `m`.
 pub fn lattice_kernel_sum<const D: usize>(kernel: &FixedKernel, dx: f64) -> f64 {
-    let n = (kernel.radius() / dx).ceil() as i64;
-    let span = 2 * n + 1;
-    let total = span.pow(D as u32);
-    let mut s = 0.0;
-    for m in 0..total {
-        let mut mm = m;
-        let mut r2 = 0.0;
-        for _ in 0..D {
-            let k = mm % span - n;
-            mm /= span;
-            r2 += (k as f64 * dx).powi(2);
-        }
-        s += kernel.w(r2.sqrt());
-    }
+    let mut s = kernel.w0();
+    for_lattice_neighbours::<D>(kernel, dx, |x| {
+        s += kernel.w(x.iter().map(|v| v * v).sum::<f64>().sqrt());
+    });
     s
 }
 
 /// Number of lattice nodes (the centre included) strictly inside the
 /// kernel support.
 pub fn lattice_neighbours<const D: usize>(kernel: &FixedKernel, dx: f64) -> usize {
-    let n = (kernel.radius() / dx).ceil() as i64;
-    let span = 2 * n + 1;
-    let total = span.pow(D as u32);
-    let r2max = kernel.radius() * kernel.radius();
+    let mut n = 1;
+    for_lattice_neighbours::<D>(kernel, dx, |_| n += 1);
+    n
+}
+
+/// Spectral radius of the pressure operator over its Jacobi diagonal on
+/// the full lattice of spacing `dx` (equal masses and densities): a plane
+/// wave `k_j = exp(i q . x_j)` is an eigenvector with eigenvalue
+/// `|sum_j sin(q . x_j) grad W(x_j)|^2 / sum_j |grad W(x_j)|^2` (the
+/// double sum `sum_j m (k_i + k_j) grad W_ij` of the velocity update and
+/// `sum_j m (v_i - v_j) . grad W_ij` of the density rate each turn the wave
+/// into `sum_j sin(q . x_j) grad W_j`; the lattice's `sum_j grad W_j` is 0).
+/// The maximum over a grid of `q` in `[0, pi/dx]^D` (the symbol is even in
+/// each component): 3.34 for Wendland C2 at h/dx = 1.5 in 2D, 5.67 at 2.0,
+/// 8.78 at 2.5; 4.20 at 1.3 in 3D. Cost: O(q grid x neighbours), about
+/// 1e4 x 80 kernel gradients in 3D at h/dx = 1.3, once per scene.
+pub fn lattice_spectral_radius<const D: usize>(kernel: &FixedKernel, dx: f64) -> f64 {
+    let mut nodes: Vec<([f64; D], [f64; D])> = Vec::new();
+    let mut diag = 0.0;
+    for_lattice_neighbours::<D>(kernel, dx, |x| {
+        let (_, f) = kernel.w_and_grad(x.iter().map(|v| v * v).sum::<f64>().sqrt());
+        let grad = x.map(|v| f * v);
+        diag += grad.iter().map(|v| v * v).sum::<f64>();
+        nodes.push((x, grad));
+    });
+    if diag == 0.0 {
+        return 1.0;
+    }
+    let per_axis: usize = if D <= 2 { 64 } else { 20 };
+    let total = per_axis.pow(D as u32);
+    let step = std::f64::consts::PI / dx / (per_axis - 1) as f64;
     (0..total)
-        .filter(|&m| {
+        .map(|m| {
             let mut mm = m;
-            let mut r2 = 0.0;
-            for _ in 0..D {
-                let k = mm % span - n;
-                mm /= span;
-                r2 += (k as f64 * dx).powi(2);
+            let q: [f64; D] = std::array::from_fn(|_| {
+                let k = mm % per_axis;
+                mm /= per_axis;
+                k as f64 * step
+            });
+            let mut s = [0.0; D];
+            for (x, grad) in &nodes {
+                let phase: f64 = (0..D).map(|a| q[a] * x[a]).sum();
+                let sn = phase.sin();
+                for a in 0..D {
+                    s[a] += sn * grad[a];
+                }
             }
-            r2 < r2max
+            s.iter().map(|v| v * v).sum::<f64>() / diag
         })
-        .count()
+        .fold(0.0, f64::max)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::sph_kernels::KernelKind;
+
+    /// The kernel gradients `(j, grad W_ij)` of every particle of a
+    /// periodic `n x n` lattice of unit spacing. Brute force over all pairs.
+    fn periodic_pairs(kernel: &FixedKernel, n: usize) -> Vec<Vec<(usize, [f64; 2])>> {
+        let pos: Vec<[f64; 2]> = (0..n * n)
+            .map(|i| [(i % n) as f64, (i / n) as f64])
+            .collect();
+        let image = |a: f64| a - n as f64 * (a / n as f64).round();
+        (0..n * n)
+            .map(|i| {
+                (0..n * n)
+                    .filter_map(|j| {
+                        let d = [image(pos[i][0] - pos[j][0]), image(pos[i][1] - pos[j][1])];
+                        let r = (d[0] * d[0] + d[1] * d[1]).sqrt();
+                        (j != i && r < kernel.radius()).then(|| {
+                            let f = kernel.w_and_grad(r).1;
+                            (j, [f * d[0], f * d[1]])
+                        })
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
+    /// The Jacobi-scaled pressure operator applied to `k` on the lattice
+    /// of `pairs`, as the solver composes it: the velocity `v_i = -sum_j
+    /// (k_i + k_j) grad W_ij`, then the density rate `sum_j (v_i - v_j) .
+    /// grad W_ij`, over the diagonal `|sum_j grad W_ij|^2 + sum_j |grad
+    /// W_ij|^2`.
+    fn scaled_operator(pairs: &[Vec<(usize, [f64; 2])>], k: &[f64], out: &mut [f64]) {
+        let v: Vec<[f64; 2]> = pairs
+            .iter()
+            .enumerate()
+            .map(|(i, row)| {
+                let mut v = [0.0; 2];
+                for &(j, g) in row {
+                    for a in 0..2 {
+                        v[a] -= (k[i] + k[j]) * g[a];
+                    }
+                }
+                v
+            })
+            .collect();
+        for (i, row) in pairs.iter().enumerate() {
+            let (mut rate, mut sum, mut sq) = (0.0, [0.0; 2], 0.0);
+            for &(j, g) in row {
+                rate += (v[i][0] - v[j][0]) * g[0] + (v[i][1] - v[j][1]) * g[1];
+                sum = [sum[0] + g[0], sum[1] + g[1]];
+                sq += g[0] * g[0] + g[1] * g[1];
+            }
+            out[i] = rate / (sum[0] * sum[0] + sum[1] * sum[1] + sq);
+        }
+    }
+
+    /// The plane-wave formula of `lattice_spectral_radius` against power
+    /// iteration on the explicit operator of a periodic lattice (fixed
+    /// start), for both kernels at three ratios h/dx; and the default
+    /// bounds it gives.
+    #[test]
+    fn lattice_spectral_radius_matches_power_iteration() {
+        let n = 24;
+        for kind in [KernelKind::WendlandC2, KernelKind::CubicSpline] {
+            for ratio in [1.3, 1.5, 2.0] {
+                let kernel = FixedKernel::new(kind, 2, ratio);
+                let formula = lattice_spectral_radius::<2>(&kernel, 1.0);
+                let pairs = periodic_pairs(&kernel, n);
+                let mut k: Vec<f64> = (0..n * n)
+                    .map(|i| ((i * 7919) % 101) as f64 / 101.0 - 0.5)
+                    .collect();
+                let mut ak = vec![0.0; n * n];
+                let mut lambda = 0.0;
+                for _ in 0..300 {
+                    scaled_operator(&pairs, &k, &mut ak);
+                    let norm = ak.iter().map(|v| v * v).sum::<f64>().sqrt();
+                    let knorm = k.iter().map(|v| v * v).sum::<f64>().sqrt();
+                    lambda = norm / knorm;
+                    k.iter_mut().zip(&ak).for_each(|(k, a)| *k = a / norm);
+                }
+                eprintln!(
+                    "{kind:?} h/dx = {ratio}: formula {formula:.4}, power iteration {lambda:.4}"
+                );
+                // The power iteration sees only the wavenumbers of the
+                // 24-periodic lattice, the formula a 64-point grid.
+                assert!(
+                    (formula - lambda).abs() < 0.02 * formula,
+                    "{kind:?} h/dx = {ratio}: formula {formula} against power iteration {lambda}"
+                );
+            }
+        }
+        let wendland = |dim, ratio| FixedKernel::new(KernelKind::WendlandC2, dim, ratio);
+        let hi2 = spectral_bounds::<2>(&wendland(2, 1.5), 1.0).1;
+        let hi3 = spectral_bounds::<3>(&wendland(3, 1.3), 1.0).1;
+        assert!((hi2 - 5.0).abs() < 0.05, "2D bound {hi2}");
+        assert!((hi3 - 6.3).abs() < 0.05, "3D bound {hi3}");
+    }
 }

@@ -266,6 +266,7 @@ impl<const D: usize> LiquidConfig<D> {
                 max_iterations: m.usize("max_iterations", 100, 2, 100_000),
                 max_divergence_iterations: m.usize("max_divergence_iterations", 100, 1, 100_000),
                 iteration: dfsph::Iteration::default(),
+                spectrum: dfsph::spectral_bounds::<D>(&FixedKernel::new(kernel, D, h_ratio), 1.0),
             })
         } else {
             Pressure::Wcsph
@@ -1445,8 +1446,31 @@ mod tests {
     /// (4.96e-3 at t = 4), and with the tank half or twice as wide;
     /// Monaghan's alpha = 0.1 (default 0.02) delays it at H/dx = 40 (2.9e-3
     /// at t = 2.75) without slowing its growth.
+    ///
+    /// It is the transverse instability of the square lattice under a
+    /// positive pressure: linearised about the lattice, the pressure force
+    /// `-sum_j m (2 p / rho^2) grad W_ij` moves a displacement wave of
+    /// wavenumber `k` by `-(2 p m / rho^2) M(k)`, `M(k) = sum_j Hess W(x_j)
+    /// (1 - cos k . x_j)`, and the equation of state stiffens only the
+    /// compressive direction; a negative `M` across it grows at
+    /// `sqrt(2 p m |M| / rho^2)`, which scales as `sqrt(g (H - y)) / dx`
+    /// (2.2/s at H/dx = 20, 5.5/s at 40, as measured). For Wendland C2 at
+    /// h/dx = 1.5 the most unstable mode is a shear of columns 4.5
+    /// spacings long along x, uniform in depth: the pattern seen (pairs of
+    /// columns sliding up and down against each other). Over h/dx in 1.0
+    /// to 2.3 (steps of 0.05) the 2D lattice is stable for Wendland C2 only
+    /// at 1.0 and 2.0 and for the cubic spline only at 1.2; in 3D Wendland
+    /// C2 at 1.0-1.05 and 1.4-1.45 (the default 1.3 is not). Monaghan's
+    /// artificial pressure (`eps f^4`) adds short-range repulsion and
+    /// widens the unstable band. At `h_ratio = 2.0` the tank stays at
+    /// rest: at H/dx = 20 below 1e-3 from t = 1.5 to 4 (0.37-0.93e-3), at
+    /// H/dx = 40 from t = 0.75 to 3 (0.19-0.62e-3); but its start's
+    /// transient is 4x larger (6.5e-3 at t = 0.25, 1.3e-3 at t = 1, so
+    /// the window of the test above fails), the Poiseuille profile is 1.5 %
+    /// off instead of 0.7 %, and a step costs about 1.8x the pairs; 1.5
+    /// stays the default.
     #[test]
-    #[ignore = "wcsph: a mode of the column grows past t = 2 at H/dx = 20 and past t = 1 at H/dx = 40; target 1e-3 not met there"]
+    #[ignore = "wcsph: the square lattice's transverse mode grows past t = 2 at H/dx = 20 and past t = 1 at H/dx = 40 at h/dx = 1.5; target 1e-3 not met there"]
     fn hydrostatic_tank_particles_stay_at_rest_longer_and_finer() {
         assert_at_rest(&tank_speed_history("", 0.05, 4.0));
         assert_at_rest(&tank_speed_history("", 0.025, 2.0));
@@ -1656,6 +1680,40 @@ mod tests {
         assert!(worst <= 1e-4, "density solve ended at {worst:.2e}");
     }
 
+    /// The density solve converges with wide supports, where the operator's
+    /// spectrum is wider (the Chebyshev bound follows the lattice's
+    /// spectral radius): with the fixed bounds of the default ratios (5 in
+    /// 2D, 6 in 3D) the 2D tank diverged in its first step at h/dx = 2.0
+    /// and 2.5 (particles at 1e33), the 3D tank at 2.0 (3D at 1.5: 9.3
+    /// iterations per step with the fixed bound, 11.0 with 1.5 times the
+    /// lattice's radius, 9.4). Tanks of depth 1 at H/dx = 20 (2D) and 8
+    /// (3D) to t = 0.3.
+    #[test]
+    fn dfsph_converges_with_wide_supports() {
+        fn check<const D: usize>(solver: &str, h: f64, kernel: &str, ratio: f64) {
+            let extra = format!("{DFSPH_TANK}\nkernel = \"{kernel}\"\nh_ratio = {ratio}");
+            let sc = scene(solver, "hydrostatic_tank", h, 0.3, &extra);
+            let mut s = Liquid::<D>::new(LiquidConfig::<D>::from_scene(&sc).unwrap());
+            let (it, div, worst) = dfsph_run(&mut s, 0.3, 0.1);
+            eprintln!(
+                "dfsph tank {solver} {kernel} h/dx = {ratio}: iterations {it:.1} + {div:.1}, worst solve error {worst:.2e}"
+            );
+            assert!(
+                worst <= 1e-4,
+                "{solver} {kernel} h/dx = {ratio}: density solve ended at {worst:.2e}"
+            );
+            assert!(
+                it < 1000.0,
+                "{solver} {kernel} h/dx = {ratio}: density solve capped"
+            );
+        }
+        check::<2>("sph2d", 0.05, "wendland_c2", 2.0);
+        check::<2>("sph2d", 0.05, "wendland_c2", 2.5);
+        check::<2>("sph2d", 0.05, "cubic_spline", 2.0);
+        check::<3>("sph3d", 0.125, "wendland_c2", 1.5);
+        check::<3>("sph3d", 0.125, "wendland_c2", 2.0);
+    }
+
     #[test]
     fn dfsph_dam_break_2d() {
         let a = 1.0;
@@ -1783,8 +1841,9 @@ mod tests {
             );
             assert!(cheb_err <= tol, "{name}: Chebyshev ended at {cheb_err:.2e}");
             assert!(jac_err <= tol, "{name}: Jacobi ended at {jac_err:.2e}");
-            // Measured 4.5 against 14.3 (tank) and 5.5 against 10.9 (dam
-            // break); the 3D dam break at 1e4 particles: 5.1 against 19.6.
+            // Measured 4.5 against 16.1 (tank) and 5.4 against 13.6 (dam
+            // break) with the relaxation 2 / hi = 0.40 (at 0.5: 14.3 and
+            // 10.9); the 3D dam break at 1e4 particles: 5.1 against 19.6.
             assert!(
                 cheb < 0.6 * jac,
                 "{name}: Chebyshev {cheb:.1} iterations per step against Jacobi {jac:.1}"
