@@ -31,12 +31,11 @@ cores from the process it is compared with, hence the passive wait).
 """
 
 import argparse
-import json
 import os
-import tempfile
 import time
 
 import pysplishsplash as sph
+from splishsplash_common import models_dir, simulator
 
 
 def scene(dx, dt, boundary, models):
@@ -107,19 +106,8 @@ def main():
     ap.add_argument("--boundary", type=int, default=0)
     args = ap.parse_args()
 
-    exe_dir = os.path.dirname(os.sys.executable)
-    models = os.path.join(exe_dir, "data", "models")
-    work = tempfile.mkdtemp(prefix="sph-peer-")
-    path = os.path.join(work, "dam3d.json")
-    with open(path, "w") as f:
-        json.dump(scene(args.dx, args.dt, args.boundary, models), f, indent=1)
-
-    base = sph.Exec.SimulatorBase()
-    base.init(
-        sceneFile=path,
-        useGui=False,
-        outputDir=os.path.join(work, "out"),
-    )
+    models = models_dir()
+    base = simulator(scene(args.dx, args.dt, args.boundary, models), "dam3d")
     # `run` initialises the simulation and steps it to STOP_AT; the
     # callback after each step records the clocks and the iterations.
     total = args.warmup + args.steps
