@@ -1153,6 +1153,90 @@ pub fn non_pressure<const D: usize>(
         .sqrt()
 }
 
+/// The reported pressure: the raw `p = rho (k + kv)` of the fluid
+/// averaged over each particle's fluid neighbours by a kernel-weighted
+/// linear least-squares fit (value and gradient at `x_i`, weights `W_ij`,
+/// the particle itself included), which reproduces a linear field exactly,
+/// at walls and the free surface too, and removes the modes the pressure
+/// operator cannot see. Its plane-wave symbol `sum_j grad W_j sin(q . x_j)`
+/// vanishes wherever every `sin(q . x_j)` does: at `q = (0, pi/dx)`,
+/// alternate layers of pressure, and at the lattice's other corners; such
+/// a `k` moves no particle, so the solves leave it as it comes. On the 2D
+/// tank at h/dx = 1.5 it stood at +-1.9 % of rho0 g H between layers near
+/// the surface (layer means at t = 2 alternating from -0.1/-0.4 % at the
+/// bottom to +1.9/-1.9 % below the surface), and filtering the warm start
+/// did not remove it (each solve makes it anew). The kernel average keeps
+/// 6.9 % of the layer mode (Wendland C2 at 1.5 in 2D; 2.6 % of the
+/// checkerboard). The particles' dynamics use the raw `k`: the filter is
+/// the output's. Falls back to the plain kernel average where the fit is
+/// singular (too few neighbours). Cost: one sweep over the fluid's pairs,
+/// `(D + 1)^2` products per pair, and a `(D + 1)`-square solve per
+/// particle.
+pub fn reported_pressure<const D: usize>(g: &Geometry<D>, raw: &[f64]) -> Vec<f64> {
+    let nf = g.nf();
+    let (w0, inv_h) = (g.kernel.w0(), 1.0 / g.kernel.h());
+    let n = D + 1;
+    (0..nf)
+        .into_par_iter()
+        .map(|i| {
+            let mut m = [[0.0; 4]; 4];
+            let mut r = [0.0; 4];
+            m[0][0] = w0;
+            r[0] = w0 * raw[i];
+            g.for_pairs(i, |j, d, w, _| {
+                if j >= nf {
+                    return;
+                }
+                // The basis (1, (x_j - x_i) / h) at the neighbour.
+                let mut e = [1.0, 0.0, 0.0, 0.0];
+                for a in 0..D {
+                    e[a + 1] = -d[a] * inv_h;
+                }
+                for a in 0..n {
+                    r[a] += w * raw[j] * e[a];
+                    for b in 0..n {
+                        m[a][b] += w * e[a] * e[b];
+                    }
+                }
+            });
+            let shepard = r[0] / m[0][0];
+            solve_small(&mut m, &mut r, n).unwrap_or(shepard)
+        })
+        .collect()
+}
+
+/// Solves the `n x n` system `m x = r` (`n <= 4`) by Gaussian elimination
+/// with partial pivoting and returns `x_0`; `None` when a pivot falls below
+/// `1e-8` of the largest diagonal entry.
+fn solve_small(m: &mut [[f64; 4]; 4], r: &mut [f64; 4], n: usize) -> Option<f64> {
+    let scale = (0..n).map(|a| m[a][a].abs()).fold(0.0, f64::max);
+    for c in 0..n {
+        let p = (c..n).max_by(|&a, &b| m[a][c].abs().total_cmp(&m[b][c].abs()))?;
+        if m[p][c].abs() <= 1e-8 * scale {
+            return None;
+        }
+        m.swap(c, p);
+        r.swap(c, p);
+        let (pivot_row, rest) = m.split_at_mut(c + 1);
+        let pivot = &pivot_row[c];
+        for (a, row) in rest[..n - c - 1].iter_mut().enumerate() {
+            let f = row[c] / pivot[c];
+            for (x, y) in row[c..n].iter_mut().zip(&pivot[c..n]) {
+                *x -= f * y;
+            }
+            r[c + 1 + a] -= f * r[c];
+        }
+    }
+    for c in (0..n).rev() {
+        let mut v = r[c];
+        for b in c + 1..n {
+            v -= m[c][b] * r[b];
+        }
+        r[c] = v / m[c][c];
+    }
+    Some(r[0])
+}
+
 /// Calls `f` with the offset of every node of the lattice of spacing `dx`
 /// strictly inside the support of `kernel` around the origin, the origin
 /// excluded.

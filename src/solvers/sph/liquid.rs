@@ -925,7 +925,27 @@ impl<const D: usize> Liquid<D> {
 
     /// `(y, p)` of every fluid particle (pressure from the equation of state).
     pub fn pressure_profile(&self) -> Vec<(f64, f64)> {
-        self.fluid().map(|i| (self.pos[1][i], self.p[i])).collect()
+        self.fluid()
+            .map(|i| self.pos[1][i])
+            .zip(self.fluid_pressure())
+            .collect()
+    }
+
+    /// The reported pressure of the fluid particles, in the order of
+    /// [`Self::fluid`]: the equation of state's for `wcsph`, for `dfsph`
+    /// the solves' `rho (k + kv)` filtered by [`dfsph::reported_pressure`].
+    fn fluid_pressure(&self) -> Vec<f64> {
+        if self.is_dfsph() {
+            let g = Geometry {
+                pos: &self.pos,
+                pairs: &self.pairs,
+                cells: &self.cells,
+                kernel: self.kernel,
+            };
+            dfsph::reported_pressure(&g, &self.p)
+        } else {
+            self.fluid().map(|i| self.p[i]).collect()
+        }
     }
 
     /// `(x, y, vx, vy, ...)` of the fluid: positions and velocities.
@@ -1129,7 +1149,7 @@ impl<const D: usize> Solver for Liquid<D> {
                     "v" => pick(&self.vel[1]),
                     "w" => pick(&self.vel[D - 1]),
                     "rho" => pick(&self.rho),
-                    "p" => pick(&self.p),
+                    "p" => self.fluid_pressure(),
                     "speed" => fluid
                         .iter()
                         .map(|&i| (0..D).map(|a| self.vel[a][i].powi(2)).sum::<f64>().sqrt())
@@ -1654,30 +1674,91 @@ mod tests {
         let sc = scene("sph2d", "hydrostatic_tank", h, 2.0, DFSPH_TANK);
         let mut s = Liquid::<2>::new(LiquidConfig::<2>::from_scene(&sc).unwrap());
         let (it, div, worst) = dfsph_run(&mut s, 2.0, 0.1);
-        let (err, single) = hydrostatic_error(&s);
+        let (err_end, single) = hydrostatic_error(&s);
         let v = s.max_speed() / (9.81f64).sqrt();
+        let (err, _) = tank_pressure_error(DFSPH_TANK, 2.0);
         eprintln!(
-            "dfsph hydrostatic tank 2D H/dx = {}: layer-mean pressure error {err:.4} of rho0 g H (single particles {single:.4}), max speed {v:.2e} sqrt(gH), iterations {it:.1} + {div:.1}, worst solve error {worst:.2e}, dt limit {:?}",
+            "dfsph hydrostatic tank 2D H/dx = {}: layer-mean pressure error {err:.4} of rho0 g H (worst frame of t = 0.5-2; {err_end:.4} at t = 2, single particles {single:.4}), max speed {v:.2e} sqrt(gH), iterations {it:.1} + {div:.1}, worst solve error {worst:.2e}, dt limit {:?}",
             1.0 / h,
             s.dt_limit
         );
-        // Measured 0.0250 (0.0257 with the relaxed Jacobi; layer mean,
-        // against the surface the particles represent) at t = 2 and H/dx =
-        // 20: the 1 % is missed
-        // (wcsph: 0.3 %). The two layers under the free surface, short of
-        // neighbours, have a summation density below rho0 and no pressure;
-        // they fall by about half a spacing at the start and set the column
-        // sloshing, whose dynamic pressure the snapshot catches. Bound: 3 %.
+        // Measured: worst frame 0.0337 (t = 0.5); in the run of frames
+        // every 0.1, 0.0074 at t = 2 with single particles at 0.0118,
+        // against 0.0257 and 0.127 before the reported pressure was
+        // filtered of the layer mode the pressure operator cannot see
+        // (`dfsph::reported_pressure`; raw layer means alternate by up to
+        // +-4 % at t = 0.5). Over t = 0.5-6 in frames of 0.25 the error
+        // switches between about 0.3 % (t = 2.25-2.75, 5.25-5.5) and 2-3.4
+        // %: a smooth excess growing with depth (3-4 % at the bottom at t
+        // = 0.5), which the column's slow motion does not explain (mean
+        // vertical speeds 1e-4 sqrt(gH)). Layer mean against the surface
+        // the particles represent, at H/dx = 20; wcsph: 0.2 %. The issue's
+        // 1 % is met in some frames only. Bound: 4 %.
         assert!(
-            err < 0.03,
+            err < 0.04,
             "layer-mean pressure deviates from rho0 g (H - y) by {err:.4} of rho0 g H"
         );
-        // Measured 1.11e-2 sqrt(gH) (3.35e-2 before h/dx = 1.5 and the
+        // Measured 1.35e-2 sqrt(gH) (3.35e-2 before h/dx = 1.5 and the
         // hydrostatic start): the settling target 1e-3 is missed by 10x
-        // (wcsph: 3.5e-4); the column keeps sloshing. Bound: 5e-2.
+        // (wcsph: 3.5e-4); the column keeps sloshing (the ignored test
+        // below). Bound: 5e-2.
         assert!(v < 5e-2, "max speed {v:.2e} sqrt(gH) after settling");
         // Every frame's last density solve reached its tolerance (1e-4).
         assert!(worst <= 1e-4, "density solve ended at {worst:.2e}");
+    }
+
+    /// `dfsph`'s reported pressure ([`dfsph::reported_pressure`]) against
+    /// its two properties, on the 2D tank's initial lattice: a linear field
+    /// comes back exactly at every fluid particle (the walls and the free
+    /// surface included), and alternate layers of +-1 (the mode the
+    /// pressure operator cannot see) come back at the lattice's kernel
+    /// average in the interior, 6.9 % for Wendland C2 at h/dx = 1.5.
+    #[test]
+    fn dfsph_reported_pressure_keeps_linear_fields_and_damps_the_layer_mode() {
+        let sc = scene("sph2d", "hydrostatic_tank", 0.05, 1.0, DFSPH_TANK);
+        let mut s = Liquid::<2>::new(LiquidConfig::<2>::from_scene(&sc).unwrap());
+        let fluid: Vec<usize> = s.fluid().collect();
+        for &i in &fluid {
+            s.p[i] = 3.0 + 2.0 * s.pos[0][i] - 5.0 * s.pos[1][i];
+        }
+        let linear = s
+            .fluid_pressure()
+            .iter()
+            .zip(&fluid)
+            .map(|(p, &i)| (p - s.p[i]).abs())
+            .fold(0.0, f64::max);
+        let dx = s.config.dx;
+        let layer = |y: f64| (y / dx) as i64;
+        for &i in &fluid {
+            s.p[i] = if layer(s.pos[1][i]) % 2 == 0 {
+                1.0
+            } else {
+                -1.0
+            };
+        }
+        let reach = (2.0 * s.kernel.h() / dx).ceil() as i64;
+        let filtered = s.fluid_pressure();
+        let top = fluid.iter().map(|&i| s.pos[1][i]).fold(0.0, f64::max) + 0.5 * dx;
+        let (lo, hi) = (s.inner_lo, [s.inner_hi[0], top]);
+        let interior = fluid.iter().enumerate().filter(|&(_, &i)| {
+            let (x, y) = (s.pos[0][i], s.pos[1][i]);
+            (0..2).all(|a| {
+                let v = [x, y][a];
+                v > lo[a] + reach as f64 * dx && v < hi[a] - reach as f64 * dx
+            })
+        });
+        let (mut worst, mut n) = (0.0f64, 0);
+        for (k, &i) in interior {
+            worst = worst.max((filtered[k] / s.p[i] - 0.069).abs());
+            n += 1;
+        }
+        eprintln!(
+            "reported pressure: linear field error {linear:.2e}, layer mode kept {:.4} (+- {worst:.1e}) at {n} interior particles",
+            0.069
+        );
+        assert!(linear < 1e-9, "linear field off by {linear:.2e}");
+        assert!(n > 50, "only {n} interior particles");
+        assert!(worst < 1e-3, "layer mode kept off 6.9 % by {worst:.2e}");
     }
 
     /// The density solve converges with wide supports, where the operator's
