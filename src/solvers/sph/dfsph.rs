@@ -1237,6 +1237,16 @@ fn solve_small(m: &mut [[f64; 4]; 4], r: &mut [f64; 4], n: usize) -> Option<f64>
     Some(r[0])
 }
 
+/// The `D` digits of `m` in base `base`, lowest first: the index of the
+/// `m`-th point of a grid of `base^D` points.
+fn digits<const D: usize>(mut m: usize, base: usize) -> [usize; D] {
+    std::array::from_fn(|_| {
+        let k = m % base;
+        m /= base;
+        k
+    })
+}
+
 /// Calls `f` with the offset of every node of the lattice of spacing `dx`
 /// strictly inside the support of `kernel` around the origin, the origin
 /// excluded.
@@ -1245,16 +1255,11 @@ fn for_lattice_neighbours<const D: usize>(
     dx: f64,
     mut f: impl FnMut([f64; D]),
 ) {
-    let n = (kernel.radius() / dx).ceil() as i64;
+    let n = (kernel.radius() / dx).ceil() as usize;
     let span = 2 * n + 1;
     let r2max = kernel.radius() * kernel.radius();
     for m in 0..span.pow(D as u32) {
-        let mut mm = m;
-        let x: [f64; D] = std::array::from_fn(|_| {
-            let k = mm % span - n;
-            mm /= span;
-            k as f64 * dx
-        });
+        let x = digits::<D>(m, span).map(|k| (k as f64 - n as f64) * dx);
         let r2: f64 = x.iter().map(|v| v * v).sum();
         if r2 > 0.0 && r2 < r2max {
             f(x);
@@ -1288,9 +1293,11 @@ pub fn lattice_neighbours<const D: usize>(kernel: &FixedKernel, dx: f64) -> usiz
 /// `sum_j m (v_i - v_j) . grad W_ij` of the density rate each turn the wave
 /// into `sum_j sin(q . x_j) grad W_j`; the lattice's `sum_j grad W_j` is 0).
 /// The maximum over a grid of `q` in `[0, pi/dx]^D` (the symbol is even in
-/// each component): 3.34 for Wendland C2 at h/dx = 1.5 in 2D, 5.67 at 2.0,
-/// 8.78 at 2.5; 4.20 at 1.3 in 3D. Cost: O(q grid x neighbours), about
-/// 1e4 x 80 kernel gradients in 3D at h/dx = 1.3, once per scene.
+/// each component) with non-increasing components (it is symmetric under
+/// exchanging axes): 3.34 for Wendland C2 at h/dx = 1.5 in 2D, 5.67 at
+/// 2.0, 8.78 at 2.5; 4.20 at 1.3 in 3D. Cost: O(q grid x neighbours),
+/// once per scene: 1540 x 80 sines in 3D at h/dx = 1.3 (1.6 ms; at 2.5,
+/// 1540 x 485 in 10 ms).
 pub fn lattice_spectral_radius<const D: usize>(kernel: &FixedKernel, dx: f64) -> f64 {
     let mut nodes: Vec<([f64; D], [f64; D])> = Vec::new();
     let mut diag = 0.0;
@@ -1304,16 +1311,12 @@ pub fn lattice_spectral_radius<const D: usize>(kernel: &FixedKernel, dx: f64) ->
         return 1.0;
     }
     let per_axis: usize = if D <= 2 { 64 } else { 20 };
-    let total = per_axis.pow(D as u32);
     let step = std::f64::consts::PI / dx / (per_axis - 1) as f64;
-    (0..total)
-        .map(|m| {
-            let mut mm = m;
-            let q: [f64; D] = std::array::from_fn(|_| {
-                let k = mm % per_axis;
-                mm /= per_axis;
-                k as f64 * step
-            });
+    (0..per_axis.pow(D as u32))
+        .map(|m| digits::<D>(m, per_axis))
+        .filter(|idx| idx.windows(2).all(|w| w[0] >= w[1]))
+        .map(|idx| {
+            let q = idx.map(|k| k as f64 * step);
             let mut s = [0.0; D];
             for (x, grad) in &nodes {
                 let phase: f64 = (0..D).map(|a| q[a] * x[a]).sum();
