@@ -404,6 +404,10 @@ pub struct Liquid<const D: usize> {
     kernel: FixedKernel,
     t: f64,
     mass: f64,
+    /// `dfsph`: the lattice's gradient moment
+    /// ([`dfsph::lattice_gradient_moment`]), which turns the solves'
+    /// pressure into the one whose gradient the particles feel.
+    pressure_scale: f64,
     pos: [Vec<f64>; D],
     vel: [Vec<f64>; D],
     rho: Vec<f64>,
@@ -528,6 +532,11 @@ impl<const D: usize> Liquid<D> {
         } else {
             config.rho0 * config.dx.powi(D as i32)
         };
+        let pressure_scale = if dfsph {
+            dfsph::lattice_gradient_moment::<D>(&kernel, config.dx)
+        } else {
+            1.0
+        };
         let mut df = if dfsph {
             Buffers::new(n)
         } else {
@@ -545,6 +554,7 @@ impl<const D: usize> Liquid<D> {
             kernel,
             t: 0.0,
             mass,
+            pressure_scale,
             pos,
             vel,
             p: zeros(),
@@ -933,7 +943,8 @@ impl<const D: usize> Liquid<D> {
 
     /// The reported pressure of the fluid particles, in the order of
     /// [`Self::fluid`]: the equation of state's for `wcsph`, for `dfsph`
-    /// the solves' `rho (k + kv)` filtered by [`dfsph::reported_pressure`].
+    /// the solves' `rho (k + kv)` filtered by [`dfsph::reported_pressure`]
+    /// and scaled by the lattice's gradient moment (`pressure_scale`).
     fn fluid_pressure(&self) -> Vec<f64> {
         if self.is_dfsph() {
             let g = Geometry {
@@ -942,7 +953,9 @@ impl<const D: usize> Liquid<D> {
                 cells: &self.cells,
                 kernel: self.kernel,
             };
-            dfsph::reported_pressure(&g, &self.p)
+            let mut p = dfsph::reported_pressure(&g, &self.p);
+            p.iter_mut().for_each(|v| *v *= self.pressure_scale);
+            p
         } else {
             self.fluid().map(|i| self.p[i]).collect()
         }
@@ -1496,14 +1509,23 @@ mod tests {
         assert_at_rest(&tank_speed_history("", 0.025, 2.0));
     }
 
-    /// The same target for dfsph, not met: 1.1e-2 sqrt(g H) at t = 2
-    /// (2.7e-2 at its worst, t = 1.25). The two layers under the free
-    /// surface, short of neighbours, fall by about half a spacing and set
-    /// the column sloshing.
+    /// The same target for dfsph, not met: at the density tolerance 1e-5,
+    /// in 1e-3 sqrt(g H) every 0.25 from t = 0.25: 10.4, 22.1, 24.4, 20.1,
+    /// 24.1, 26.9, 12.8, 7.9 (1.35e-2 at t = 2 at the tolerance 1e-4, and
+    /// 2.5-3e-3 mostly at 1e-6 over t = 4-10). The two layers under the
+    /// free surface, short of neighbours, fall by about half a spacing;
+    /// then the square lattice rearranges in bursts, columns sliding past
+    /// each other in the interior and the bottom row along the wall (the
+    /// fastest particles, t = 2-10). The lattice is the wcsph test's:
+    /// with the cubic spline at h/dx = 1.2, the ratio where its lattice is
+    /// stable, the tank settles below 1e-3 from t = 5.8 (3.5-8.8e-4 to t =
+    /// 9.3, 1.1-1.3e-3 at 9.7-10.5, 4.6-7.1e-4 to 11.7), but at H/dx = 40
+    /// the column collapses at t = 0.18 (the density guard: 18 %
+    /// compression at the 99th percentile, with about 18 neighbours).
     #[test]
-    #[ignore = "dfsph: 1.1e-2 sqrt(gH) at t = 2 (surface layers fall and the column sloshes); target 1e-3 not met"]
+    #[ignore = "dfsph: 7.9e-3 sqrt(gH) at t = 2 (surface layers fall, the square lattice rearranges); target 1e-3 not met"]
     fn dfsph_hydrostatic_tank_particles_stay_at_rest() {
-        assert_at_rest(&tank_speed_history(DFSPH_TANK, 0.05, 2.0));
+        assert_at_rest(&tank_speed_history(DFSPH_TANK_TIGHT, 0.05, 2.0));
     }
 
     fn dam_history<const D: usize>(
@@ -1650,6 +1672,9 @@ mod tests {
     const DFSPH: &str = "[method]\npressure = \"dfsph\"";
     /// `dfsph` with the solve tolerances of the tank tests.
     const DFSPH_TANK: &str = "[method]\npressure = \"dfsph\"\ndensity_tolerance = 1e-4\ndivergence_tolerance = 0.01\nmax_iterations = 1000";
+    /// The tank's method at a tenth of [`DFSPH_TANK`]'s density tolerance
+    /// (0.001 %): the tolerance the pressure test needs (`dfsph_hydrostatic_tank`).
+    const DFSPH_TANK_TIGHT: &str = "[method]\npressure = \"dfsph\"\ndensity_tolerance = 1e-5\ndivergence_tolerance = 0.01\nmax_iterations = 1000";
 
     /// Runs `s` to `end` in frames of `every`, returning the frames' mean
     /// density-solve and divergence-solve iterations and the largest final
@@ -1671,46 +1696,52 @@ mod tests {
     #[test]
     fn dfsph_hydrostatic_tank() {
         let h = 0.05;
-        let sc = scene("sph2d", "hydrostatic_tank", h, 2.0, DFSPH_TANK);
+        let sc = scene("sph2d", "hydrostatic_tank", h, 2.0, DFSPH_TANK_TIGHT);
         let mut s = Liquid::<2>::new(LiquidConfig::<2>::from_scene(&sc).unwrap());
         let (it, div, worst) = dfsph_run(&mut s, 2.0, 0.1);
         let (err_end, single) = hydrostatic_error(&s);
         let v = s.max_speed() / (9.81f64).sqrt();
-        let (err, _) = tank_pressure_error(DFSPH_TANK, 2.0);
+        let (err, _) = tank_pressure_error(DFSPH_TANK_TIGHT, 2.0);
         eprintln!(
             "dfsph hydrostatic tank 2D H/dx = {}: layer-mean pressure error {err:.4} of rho0 g H (worst frame of t = 0.5-2; {err_end:.4} at t = 2, single particles {single:.4}), max speed {v:.2e} sqrt(gH), iterations {it:.1} + {div:.1}, worst solve error {worst:.2e}, dt limit {:?}",
             1.0 / h,
             s.dt_limit
         );
-        // Measured: worst frame 0.0337 (t = 0.5); in the run of frames
-        // every 0.1, 0.0074 at t = 2 with single particles at 0.0118,
-        // against 0.0257 and 0.127 before the reported pressure was
-        // filtered of the layer mode the pressure operator cannot see
-        // (`dfsph::reported_pressure`; raw layer means alternate by up to
-        // +-4 % at t = 0.5). Over t = 0.5-6 in frames of 0.25 the error
-        // switches between about 0.3 % (t = 2.25-2.75, 5.25-5.5) and 2-3.4
-        // %: a smooth excess growing with depth (3-4 % at the bottom at t
-        // = 0.5), which the column's slow motion does not explain (mean
-        // vertical speeds 1e-4 sqrt(gH)). Layer mean against the surface
-        // the particles represent, at H/dx = 20; wcsph: 0.2 %. The issue's
-        // 1 % is met in some frames only. Bound: 4 %.
+        // Measured: worst frame 0.0090 (t = 1; frames of t = 0.5-2: 0.89,
+        // 0.88, 0.90, 0.85, 0.75, 0.69, 0.63 %), 0.0066 at t = 2 with
+        // single particles at 0.0117; layer mean against the surface the
+        // particles represent, at H/dx = 20 (wcsph: 0.2 %). Two parts,
+        // found at a density tolerance of 1e-6 (converged, 0.0125-0.013
+        // before the first): the SPH gradient of a linear pressure is
+        // 0.77 % short on the lattice (`dfsph::lattice_gradient_moment`,
+        // which the output now carries), and a level about a quarter of a
+        // spacing above the represented surface, uniform in depth, from
+        // the free surface's layers (0.4-0.6 % at H/dx = 40 between the
+        // lattice's rearrangements; during them, at t = 0.5-0.75 and
+        // 3.25-4, 3-18 %, the at-rest test's bursts). The level wanders with the solve's
+        // slack: at the tolerance 1e-4 of `DFSPH_TANK` the frames swing
+        // between 0.4 % and 2.1 % (3.4 % before the gradient moment), the
+        // column rising and falling on the bottom wall, which a
+        // least-squares correction of the uniform offset after the warm
+        // start did not change. Bound: the 1 %.
         assert!(
-            err < 0.04,
+            err < 0.01,
             "layer-mean pressure deviates from rho0 g (H - y) by {err:.4} of rho0 g H"
         );
-        // Measured 1.35e-2 sqrt(gH) (3.35e-2 before h/dx = 1.5 and the
-        // hydrostatic start): the settling target 1e-3 is missed by 10x
-        // (wcsph: 3.5e-4); the column keeps sloshing (the ignored test
-        // below). Bound: 5e-2.
+        // Measured 8.2e-3 sqrt(gH) at t = 2 (1.35e-2 at the tolerance
+        // 1e-4): the settling target 1e-3 is missed (wcsph: 3.5e-4); the
+        // column's square lattice rearranges (the ignored test below).
+        // Bound: 5e-2.
         assert!(v < 5e-2, "max speed {v:.2e} sqrt(gH) after settling");
-        // Every frame's last density solve reached its tolerance (1e-4).
-        assert!(worst <= 1e-4, "density solve ended at {worst:.2e}");
+        // Every frame's last density solve reached its tolerance (1e-5).
+        assert!(worst <= 1e-5, "density solve ended at {worst:.2e}");
     }
 
     /// `dfsph`'s reported pressure ([`dfsph::reported_pressure`]) against
     /// its two properties, on the 2D tank's initial lattice: a linear field
     /// comes back exactly at every fluid particle (the walls and the free
-    /// surface included), and alternate layers of +-1 (the mode the
+    /// surface included) times the lattice's gradient moment
+    /// ([`dfsph::lattice_gradient_moment`], 0.9923), and alternate layers of +-1 (the mode the
     /// pressure operator cannot see) come back at the lattice's kernel
     /// average in the interior, 6.9 % for Wendland C2 at h/dx = 1.5.
     #[test]
@@ -1721,11 +1752,14 @@ mod tests {
         for &i in &fluid {
             s.p[i] = 3.0 + 2.0 * s.pos[0][i] - 5.0 * s.pos[1][i];
         }
+        // The output is the filter's times the lattice's gradient moment.
+        let c = s.pressure_scale;
+        assert!((c - 0.9923).abs() < 1e-4, "gradient moment {c}");
         let linear = s
             .fluid_pressure()
             .iter()
             .zip(&fluid)
-            .map(|(p, &i)| (p - s.p[i]).abs())
+            .map(|(p, &i)| (p - c * s.p[i]).abs())
             .fold(0.0, f64::max);
         let dx = s.config.dx;
         let layer = |y: f64| (y / dx) as i64;
@@ -1749,7 +1783,7 @@ mod tests {
         });
         let (mut worst, mut n) = (0.0f64, 0);
         for (k, &i) in interior {
-            worst = worst.max((filtered[k] / s.p[i] - 0.069).abs());
+            worst = worst.max((filtered[k] / (c * s.p[i]) - 0.069).abs());
             n += 1;
         }
         eprintln!(
