@@ -1522,6 +1522,23 @@ mod tests {
     /// 9.3, 1.1-1.3e-3 at 9.7-10.5, 4.6-7.1e-4 to 11.7), but at H/dx = 40
     /// the column collapses at t = 0.18 (the density guard: 18 %
     /// compression at the 99th percentile, with about 18 neighbours).
+    /// Left to settle longer, the default (Wendland C2, h/dx = 1.5, at the
+    /// tolerance 1e-5) stays below 1e-3 from t = 17.5 to 32 (3.1-9.6e-4,
+    /// frames of 0.5), and from t = 20 to 32 with SPlisHSPlasH's viscosity
+    /// of 0.01 m^2/s; at H/dx = 40 it does not settle: 0.5-2.4e-2 to t =
+    /// 17, then a steady 4e-3 with the pressure 1.8 % off. There the
+    /// frames from t = 3 to 17 have the pressure 3-11 % short, by a deficit
+    /// growing linearly with depth, as if part of the column's weight were
+    /// carried elsewhere (at t = 0.5, 6 % at the bottom, about the weight
+    /// of the top 2.5 of 40 layers that fall at the start; later it lasts
+    /// for seconds while the lattice rearranges, which no fall explains).
+    /// Tried without effect: the divergence solve's neighbour threshold
+    /// (60 % of a full support) lowered to 40 % or 0 (every frame as it
+    /// was at H/dx = 20), and a divergence solve bounded below by `-k` of
+    /// the density solve instead of 0 (so that it can take back the
+    /// velocity the density solve gives a compressed surface particle):
+    /// 7.5e-4 to 1.3e-2 over t = 5-10 at H/dx = 20, the same 6-8 % short
+    /// at H/dx = 40.
     #[test]
     #[ignore = "dfsph: 7.9e-3 sqrt(gH) at t = 2 (surface layers fall, the square lattice rearranges); target 1e-3 not met"]
     fn dfsph_hydrostatic_tank_particles_stay_at_rest() {
