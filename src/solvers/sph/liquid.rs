@@ -1527,11 +1527,21 @@ mod tests {
     /// frames of 0.5), and from t = 20 to 32 with SPlisHSPlasH's viscosity
     /// of 0.01 m^2/s; at H/dx = 40 it does not settle: 0.5-2.4e-2 to t =
     /// 17, then a steady 4e-3 with the pressure 1.8 % off. There the
-    /// frames from t = 3 to 17 have the pressure 3-11 % short, by a deficit
-    /// growing linearly with depth, as if part of the column's weight were
-    /// carried elsewhere (at t = 0.5, 6 % at the bottom, about the weight
-    /// of the top 2.5 of 40 layers that fall at the start; later it lasts
-    /// for seconds while the lattice rearranges, which no fall explains).
+    /// column bounces on the bottom wall in a two-step cycle: at t = 5-7
+    /// its mean vertical velocity flips between about +8.5e-3 and -8.5e-3
+    /// m/s from one step to the next (the centre of mass by 0.005
+    /// spacings), the upper three quarters moving together over a bottom
+    /// quarter compressed by 1-4e-4, and the pressure swings by about 10 %
+    /// with it: the frames 3-11 % short (by a deficit growing linearly
+    /// with depth) are one phase of the cycle. The cycle lives on the
+    /// solves' slack: re-solved to 1e-8 (about 9000 density iterations per
+    /// step) it decays, from 1e-2 to 1.5e-3 m/s in 12 steps; at 1e-5 it
+    /// persists, with or without the divergence solve's warm start.
+    /// Without that warm start the H/dx = 40 frames are 0.5-1.6 % off from
+    /// t = 0.75 to 10 (5.5 % at t = 0.5, 2-4 % at 10.5-12) and the speed a
+    /// steady 1.3e-2; at H/dx = 20 little changes (0.46-0.6 %). A
+    /// least-squares rescaling of the warm-started `k` along itself made
+    /// the cycle grow.
     /// Tried without effect: the divergence solve's neighbour threshold
     /// (60 % of a full support) lowered to 40 % or 0 (every frame as it
     /// was at H/dx = 20), and a divergence solve bounded below by `-k` of
@@ -1733,9 +1743,10 @@ mod tests {
         // 0.77 % short on the lattice (`dfsph::lattice_gradient_moment`,
         // which the output now carries), and a level about a quarter of a
         // spacing above the represented surface, uniform in depth, from
-        // the free surface's layers (0.4-0.6 % at H/dx = 40 between the
-        // lattice's rearrangements; during them, at t = 0.5-0.75 and
-        // 3.25-4, 3-18 %, the at-rest test's bursts). The level wanders with the solve's
+        // the free surface's layers (0.4-0.6 % in some frames at H/dx =
+        // 40; 3-18 % in most of t = 3-17, the phase of a two-step bounce
+        // of the column that the solves' slack sustains: the ignored
+        // at-rest test below). The level wanders with the solve's
         // slack: at the tolerance 1e-4 of `DFSPH_TANK` the frames swing
         // between 0.4 % and 2.1 % (3.4 % before the gradient moment), the
         // column rising and falling on the bottom wall, which a
