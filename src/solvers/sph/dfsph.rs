@@ -591,6 +591,8 @@ pub struct Buffers<const D: usize> {
     pub kw: Vec<f64>,
     /// Whether the particle has enough neighbours for the divergence solve.
     pub interior: Vec<bool>,
+    /// `1 / rho_i` (the walls' `1 / rho0`), set with the densities.
+    pub inv_rho: Vec<f64>,
     /// Partial sums of the residual means, one per block of
     /// [`SUM_BLOCK`] fluid particles.
     partial: Vec<f64>,
@@ -628,6 +630,7 @@ impl<const D: usize> Buffers<D> {
             kr: vec![0.0; n],
             kw: vec![0.0; n],
             interior: vec![false; n],
+            inv_rho: vec![0.0; n],
             partial: Vec::new(),
         }
     }
@@ -648,8 +651,8 @@ impl<const D: usize> Buffers<D> {
 }
 
 /// Densities `rho_i = sum_j m W_ij` of the fluid (self, fluid and walls;
-/// the walls keep `rho0`), the factors `alpha_i` and the interior flags.
-/// One sweep over the pairs.
+/// the walls keep `rho0`), their inverses (`Buffers::inv_rho`), the
+/// factors `alpha_i` and the interior flags. One sweep over the pairs.
 pub fn densities_and_factors<const D: usize>(
     g: &Geometry<D>,
     ph: &Physics<D>,
@@ -690,6 +693,11 @@ pub fn densities_and_factors<const D: usize>(
             };
             *inside = count >= ph.min_neighbours;
         });
+    b.inv_rho[..nf]
+        .par_iter_mut()
+        .zip(rho[..nf].par_iter())
+        .for_each(|(q, r)| *q = 1.0 / r);
+    b.inv_rho[nf..].fill(1.0 / ph.rho0);
 }
 
 /// `Drho_i/Dt = sum_j m (v_i - v_j) . grad W_ij` (walls at rest) of fluid
@@ -1107,43 +1115,56 @@ pub fn wall_velocity<const D: usize>(g: &Geometry<D>, vel: &[Vec<f64>; D], vw: &
 /// gravity, Morris laminar viscosity (walls through their no-slip velocity
 /// `vw`) and Monaghan's artificial viscosity with signal speed `c_av`, as
 /// in [`super::wcsph`]. Returns the largest |acceleration|. One sweep over
-/// the pairs.
+/// the pairs, about 25 flops and one division per pair: the viscous
+/// factor `(rho_i + rho_j) / (rho_i rho_j)` is `1/rho_i + 1/rho_j` from
+/// `inv_rho`, the artificial viscosity's two divisions are one, and it is
+/// evaluated branch-free (approaching or not is a coin flip per pair): on
+/// the 3D dam break at 1e4 particles the sweep (with the walls' no-slip
+/// velocities) took 3.0-3.2 ms instead of 5.4-5.5 with the branch and
+/// three divisions, 2 threads.
 pub fn non_pressure<const D: usize>(
     g: &Geometry<D>,
     ph: &Physics<D>,
     vel: &[Vec<f64>; D],
     vw: &[Vec<f64>; D],
-    rho: &[f64],
+    (rho, inv_rho): (&[f64], &[f64]),
     acc: &mut [[f64; D]],
 ) -> f64 {
     let h = g.kernel.h();
     let eps = 0.01 * h * h;
     let nf = g.nf();
+    // Monaghan: -m Pi_ij F with Pi_ij = -alpha c mu / rho_avg for
+    // approaching pairs, mu = h v_ij . x_ij / (r^2 + eps), rho_avg =
+    // (rho_i + rho_j) / 2: 2 m alpha c h min(v.x, 0) F / ((r^2 + eps)
+    // (rho_i + rho_j)).
+    let c_av = 2.0 * ph.m * ph.alpha * ph.c_av * h;
+    let c_visc = ph.m * ph.nu;
     acc[..nf]
         .par_iter_mut()
         .enumerate()
         .map(|(i, out)| {
             let vi: [f64; D] = std::array::from_fn(|a| vel[a][i]);
-            let ri = rho[i];
+            let (ri, inv_ri) = (rho[i], inv_rho[i]);
             let mut a = ph.g;
             g.for_pairs(i, |j, d, _, f| {
-                let wall = j >= nf;
-                let rj = rho[j];
-                let r2: f64 = d.iter().map(|x| x * x).sum();
                 let mut vdx = 0.0;
                 let mut vij = [0.0; D];
-                for k in 0..D {
-                    let vj = if wall { 0.0 } else { vel[k][j] };
-                    vdx += (vi[k] - vj) * d[k];
-                    vij[k] = vi[k] - if wall { vw[k][j] } else { vj };
+                if j >= nf {
+                    // A wall: at rest in the artificial viscosity, its
+                    // no-slip velocity in the laminar one.
+                    for k in 0..D {
+                        vdx += vi[k] * d[k];
+                        vij[k] = vi[k] - at(&vw[k], j);
+                    }
+                } else {
+                    for k in 0..D {
+                        vij[k] = vi[k] - at(&vel[k], j);
+                        vdx += vij[k] * d[k];
+                    }
                 }
-                let visc = ph.m * ph.nu * (ri + rj) / (ri * rj) * f;
-                let mut av = 0.0;
-                if ph.alpha > 0.0 && vdx < 0.0 {
-                    let mu = h * vdx / (r2 + eps);
-                    let pi_ij = -ph.alpha * ph.c_av * mu / (0.5 * (ri + rj));
-                    av = -ph.m * pi_ij * f;
-                }
+                let visc = c_visc * (inv_ri + at(inv_rho, j)) * f;
+                let r2: f64 = d.iter().map(|x| x * x).sum();
+                let av = c_av * vdx.min(0.0) * f / ((r2 + eps) * (ri + at(rho, j)));
                 for k in 0..D {
                     a[k] += av * d[k] + visc * vij[k];
                 }

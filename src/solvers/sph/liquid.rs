@@ -18,6 +18,13 @@
 //! lists, densities and factors, the divergence-free solve, and the
 //! non-pressure forces of the next step (`time.integrator` does not apply:
 //! the method fixes its own symplectic-Euler order).
+//!
+//! Time step (the smallest limit; `dt_limit` names it): `wcsph` the
+//! acoustic CFL, the viscous and the force limit; `dfsph` the velocity
+//! CFL, the viscous and the force limit, and the CFL of the pressure's
+//! speed `sqrt(p / rho)` (`"pressure"`, [`Liquid::limits`]), which binds a
+//! deep column at rest. The force limit takes at least the preset's full
+//! gravity, so that a ramped start keeps its steps.
 use rayon::prelude::*;
 
 use super::adami2012_walls::{extrapolate, WallInputs};
@@ -61,6 +68,15 @@ pub enum Pressure {
 }
 /// Tait exponent.
 const GAMMA: f64 = 7.0;
+/// Courant number of `dfsph`'s pressure limit `dt <= C h / sqrt(p / rho)`
+/// ([`Liquid::limits`]), with `p / rho` the 99th percentile of the density
+/// solve's `k`. On the tanks at rest (density tolerance 1e-5) the column
+/// bounced in a two-step cycle at 0.98 (3D, h/dx = 1.3, H/dx = 20: failed
+/// at t = 0.45) and 1.28 (2D, H/dx = 40) and kept still at 0.85 and 0.75.
+/// Smaller is not better at a fixed per-step tolerance: the 2D tank's
+/// pressure (H/dx = 20) was 0.96 % off at 0.75, 1.32 % at 0.6 and 1.69 %
+/// at 0.4, with 42, 190 and 116 density iterations per step.
+const PRESSURE_COURANT: f64 = 0.75;
 /// Default `method.divergence_tolerance` of `dfsph`: the mean relative
 /// density change rate `(Drho/Dt) / rho0` the divergence-free solve
 /// iterates down to, in 1/s.
@@ -433,6 +449,10 @@ pub struct Liquid<const D: usize> {
     wall_cells: CellList<D>,
     nl: NeighbourList,
     a_max: f64,
+    /// `dfsph`: the 99th percentile of `k = p / rho` of the density solve
+    /// over the fluid (m^2/s^2), whose square root is the speed of its
+    /// pressure time-step limit.
+    k_max: f64,
     last_dt: f64,
     dt_limit: &'static str,
     n_fluid: usize,
@@ -511,9 +531,16 @@ impl<const D: usize> Liquid<D> {
         }
         let radius = kernel.radius() * 1.05;
         // Cells of half the search radius (reach 2: 3.7 candidates per
-        // neighbour in 3D instead of 6.4), or of the radius where a
-        // periodic axis is too short for that.
-        let cells = CellList::with_reach(layout.lo, layout.hi, radius, layout.periodic, 2)
+        // neighbour in 3D instead of 6.4) while they hold a few particles,
+        // or of the radius where a periodic axis is too short for that.
+        // Below 2.5 spacings the half cells hold about one particle and the
+        // runs' overhead wins: the 3D dam break's build at a radius of 2.1
+        // spacings (cubic spline, h/dx = 1.0) took 5.5 ms at reach 1
+        // against 7.0-8.0 at reach 2 with 1e4 particles (25.5 against 30
+        // at 5e4); at 2.7 (the default) reach 2 is as fast at 1e4 and
+        // faster at 5e4 (43.5 against 49 ms).
+        let reach = if radius >= 2.5 * config.dx { 2 } else { 1 };
+        let cells = CellList::with_reach(layout.lo, layout.hi, radius, layout.periodic, reach)
             .or_else(|_| CellList::new(layout.lo, layout.hi, radius, layout.periodic))
             .unwrap_or_else(|_| {
                 CellList::new(
@@ -577,6 +604,7 @@ impl<const D: usize> Liquid<D> {
             cells,
             nl: NeighbourList::default(),
             a_max: 0.0,
+            k_max: 0.0,
             last_dt: 0.0,
             n_fluid: layout.fluid.len(),
             df,
@@ -594,6 +622,7 @@ impl<const D: usize> Liquid<D> {
             s.dfsph_densities();
             s.dfsph_forces();
             s.dfsph_pressure_field();
+            s.k_max = s.dfsph_k_p99();
         } else {
             s.evaluate();
         }
@@ -647,8 +676,30 @@ impl<const D: usize> Liquid<D> {
             kernel: self.kernel,
         };
         dfsph::wall_velocity(&g, &self.vel, &mut self.vw);
-        self.a_max = dfsph::non_pressure(&g, &ph, &self.vel, &self.vw, &self.rho, &mut self.acc);
+        self.a_max = dfsph::non_pressure(
+            &g,
+            &ph,
+            &self.vel,
+            &self.vw,
+            (&self.rho, &self.df.inv_rho),
+            &mut self.acc,
+        );
         self.timings[2] += t0.elapsed().as_secs_f64();
+    }
+
+    /// `dfsph`: the 99th percentile of the density solve's `k` over the
+    /// fluid (the maximum is single particles' spikes, about twice the
+    /// hydrostatic `g H` on the tank). O(fluid) selection in the scratch.
+    fn dfsph_k_p99(&mut self) -> f64 {
+        let nf = self.n_fluid;
+        if nf == 0 {
+            return 0.0;
+        }
+        let s = &mut self.scratch;
+        s.clear();
+        s.extend_from_slice(&self.df.kappa[..nf]);
+        let at = (0.99 * (nf - 1) as f64).round() as usize;
+        *s.select_nth_unstable_by(at, f64::total_cmp).1
     }
 
     /// `dfsph`: `p = rho (k + kv)`, the pressure of both solves.
@@ -684,6 +735,7 @@ impl<const D: usize> Liquid<D> {
         };
         let (iterations, density_error) =
             dfsph::solve_density(&g, &ph, &set, &self.rho, dt, &mut self.df, &mut self.vel);
+        self.k_max = self.dfsph_k_p99();
         let t2 = std::time::Instant::now();
         self.timings[3] += t2.duration_since(t1).as_secs_f64();
         for ax in 0..D {
@@ -980,9 +1032,27 @@ impl<const D: usize> Liquid<D> {
             .fold(f64::NEG_INFINITY, f64::max)
     }
 
-    fn limits(&self) -> [(f64, &'static str); 3] {
+    fn limits(&self) -> [(f64, &'static str); 4] {
         let h = self.kernel.h();
         let vmax = self.max_speed();
+        // dfsph: a CFL on the pressure's speed sqrt(p / rho) (of the 99th
+        // percentile of `k = p / rho`). The pressure force stiffens the
+        // lattice displacements that keep the density, which the solves
+        // do not see, into modes of frequency about sqrt(p / rho) / h
+        // (the transverse analysis of the ignored wcsph tank test), and
+        // the explicit step must resolve them. A tank at rest, bounded
+        // before only by the force limit, ran at sqrt(p / rho) dt / h =
+        // 0.9-1.3: its column bounced in a growing two-step cycle (3D at
+        // h/dx = 1.3, H/dx = 20: failed at t = 0.45 with 15 % compression
+        // at the 99th percentile; 2D at H/dx = 40: pressure 9-11 % off
+        // from t = 3.4). [`PRESSURE_COURANT`] for the margin. A dam break
+        // is bound by it only while its largest speed is below `cfl /
+        // PRESSURE_COURANT` (0.4) times sqrt(p / rho): its first steps.
+        let pressure = if self.is_dfsph() && self.k_max > 0.0 {
+            PRESSURE_COURANT * h / self.k_max.sqrt()
+        } else {
+            f64::INFINITY
+        };
         let acoustic = if self.is_dfsph() {
             // Velocity CFL; a fluid at rest is bounded by the force limit
             // or, without forces, by 1 % of the preset's speed scale.
@@ -996,8 +1066,19 @@ impl<const D: usize> Liquid<D> {
         } else {
             f64::INFINITY
         };
-        let force = if self.a_max > 0.0 {
-            0.25 * (h / self.a_max).sqrt()
+        // At least the preset's full body force (gravity after its ramp):
+        // a step that starts while the ramp is near zero must not outlast
+        // the force that builds up during it.
+        let body: f64 = self
+            .config
+            .gravity(f64::INFINITY)
+            .iter()
+            .map(|x| x * x)
+            .sum::<f64>()
+            .sqrt();
+        let a = self.a_max.max(body);
+        let force = if a > 0.0 {
+            0.25 * (h / a).sqrt()
         } else {
             f64::INFINITY
         };
@@ -1005,6 +1086,7 @@ impl<const D: usize> Liquid<D> {
             (acoustic, if self.is_dfsph() { "cfl" } else { "acoustic" }),
             (viscous, "viscous"),
             (force, "force"),
+            (pressure, "pressure"),
         ]
     }
 }
@@ -1509,8 +1591,64 @@ mod tests {
         assert_at_rest(&tank_speed_history("", 0.025, 2.0));
     }
 
+    /// The 3D tank (H/dx = 20, the default h/dx = 1.3, 18308 particles) at
+    /// the density tolerance 1e-5 to t = 1: it completes and its layer-mean
+    /// pressure stays within 1.5 % of rho0 g (H_s - y). Before the pressure
+    /// limit of the time step ([`PRESSURE_COURANT`]) the column bounced in
+    /// a growing two-step cycle from t = 0.2 and the run failed its density
+    /// check at t = 0.45 (15 % compression at the 99th percentile).
+    /// Measured 1.21, 1.15, 0.75, 0.56 % at t = 0.25, 0.5, 0.75, 1 (the 3D
+    /// lattice's gradient moment is 0.970 at h/dx = 1.3); the particles
+    /// are not at rest: 2-7e-2 sqrt(g H), the square lattice rearranging.
+    #[test]
+    fn dfsph_hydrostatic_tank_3d_keeps_its_pressure() {
+        let sc = scene("sph3d", "hydrostatic_tank", 0.05, 1.0, DFSPH_TANK_TIGHT);
+        let mut s = Liquid::<3>::new(LiquidConfig::<3>::from_scene(&sc).unwrap());
+        let mut errs = Vec::new();
+        for t in [0.25, 0.5, 0.75, 1.0] {
+            run_to(&mut s, vec![0.0, t]);
+            errs.push(hydrostatic_error(&s).0);
+        }
+        eprintln!("dfsph 3D tank H/dx = 20: layer-mean pressure error at t = 0.25-1: {errs:.4?}, dt limit {:?}", s.dt_limit);
+        for (k, e) in errs.iter().enumerate() {
+            assert!(
+                *e < 0.015,
+                "pressure {:.2} % off at t = {}",
+                100.0 * e,
+                0.25 * (k + 1) as f64
+            );
+        }
+    }
+
+    /// A tank whose gravity ramps up from zero (`params.ramp_time`, the
+    /// start of Adami et al. 2012): the first step, taken at zero gravity,
+    /// must not outlast the force that builds up during it. Before the
+    /// time step's force limit had a floor at the preset's full gravity,
+    /// dfsph's first step here took the whole frame (0.25 s, 3.8x the
+    /// limit at its end) and the run failed its stability check. The ramp
+    /// did not bring dfsph to rest: 0.5-2.8e-2 sqrt(g H) over t = 1-4
+    /// (before the pressure limit of the time step).
+    #[test]
+    fn dfsph_tank_with_gravity_ramp_keeps_its_time_step() {
+        let sc = scene(
+            "sph2d",
+            "hydrostatic_tank",
+            0.05,
+            0.5,
+            "[params]\nramp_time = 1.0\n[method]\npressure = \"dfsph\"\nh_ratio = 2.0",
+        );
+        let mut s = Liquid::<2>::new(LiquidConfig::<2>::from_scene(&sc).unwrap());
+        run_to(&mut s, vec![0.0, 0.25, 0.5]);
+        let force = 0.25 * (s.kernel.h() / 9.81).sqrt();
+        assert!(s.stable_dt() <= force * (1.0 + 1e-12));
+        assert!(s.last_dt <= force * (1.0 + 1e-12), "last dt {}", s.last_dt);
+    }
+
     /// The same target for dfsph, not met: at the density tolerance 1e-5,
-    /// in 1e-3 sqrt(g H) every 0.25 from t = 0.25: 10.4, 22.1, 24.4, 20.1,
+    /// in 1e-3 sqrt(g H) every 0.25 from t = 0.25: 10.3, 21.5, 24.7, 16.6,
+    /// 19.7, 21.8, 15.1, 11.7. The rest of this paragraph was measured
+    /// before the pressure limit of the time step, under the force limit
+    /// (0.0216 s against 0.018): 10.4, 22.1, 24.4, 20.1,
     /// 24.1, 26.9, 12.8, 7.9 (1.35e-2 at t = 2 at the tolerance 1e-4, and
     /// 2.5-3e-3 mostly at 1e-6 over t = 4-10). The two layers under the
     /// free surface, short of neighbours, fall by about half a spacing;
@@ -1536,7 +1674,12 @@ mod tests {
     /// with depth) are one phase of the cycle. The cycle lives on the
     /// solves' slack: re-solved to 1e-8 (about 9000 density iterations per
     /// step) it decays, from 1e-2 to 1.5e-3 m/s in 12 steps; at 1e-5 it
-    /// persists, with or without the divergence solve's warm start.
+    /// persists, with or without the divergence solve's warm start. It is
+    /// the explicit step's instability on the pressure-stiffened lattice
+    /// (halving the step removed it), and the pressure limit
+    /// ([`PRESSURE_COURANT`]) keeps the H/dx = 40 tank at 0.6-1.2 % over
+    /// t = 0.7-6.5 (steps sampled) with the mean vertical velocity below
+    /// 2e-3 m/s.
     /// Without that warm start the H/dx = 40 frames are 0.5-1.6 % off from
     /// t = 0.75 to 10 (5.5 % at t = 0.5, 2-4 % at 10.5-12) and the speed a
     /// steady 1.3e-2; at H/dx = 20 little changes (0.46-0.6 %). A
@@ -1550,7 +1693,7 @@ mod tests {
     /// 7.5e-4 to 1.3e-2 over t = 5-10 at H/dx = 20, the same 6-8 % short
     /// at H/dx = 40.
     #[test]
-    #[ignore = "dfsph: 7.9e-3 sqrt(gH) at t = 2 (surface layers fall, the square lattice rearranges); target 1e-3 not met"]
+    #[ignore = "dfsph: 1.2e-2 sqrt(gH) at t = 2 (surface layers fall, the square lattice rearranges); target 1e-3 not met"]
     fn dfsph_hydrostatic_tank_particles_stay_at_rest() {
         assert_at_rest(&tank_speed_history(DFSPH_TANK_TIGHT, 0.05, 2.0));
     }
@@ -1734,19 +1877,22 @@ mod tests {
             1.0 / h,
             s.dt_limit
         );
-        // Measured: worst frame 0.0090 (t = 1; frames of t = 0.5-2: 0.89,
-        // 0.88, 0.90, 0.85, 0.75, 0.69, 0.63 %), 0.0066 at t = 2 with
-        // single particles at 0.0117; layer mean against the surface the
-        // particles represent, at H/dx = 20 (wcsph: 0.2 %). Two parts,
+        // Measured: worst frame 0.0096 (t = 0.5; frames of t = 0.5-2: 0.96,
+        // 0.90, 0.91, 0.87, 0.76, 0.67, 0.70 %), 0.0066 at t = 2 with
+        // single particles at 0.0156, 41.5 density iterations per step
+        // under the pressure limit of the time step (0.89-0.63 % and 19.4
+        // under the force limit, 0.0216 s against 0.018 now); layer mean
+        // against the surface the particles represent, at H/dx = 20
+        // (wcsph: 0.2 %). Two parts,
         // found at a density tolerance of 1e-6 (converged, 0.0125-0.013
         // before the first): the SPH gradient of a linear pressure is
         // 0.77 % short on the lattice (`dfsph::lattice_gradient_moment`,
         // which the output now carries), and a level about a quarter of a
         // spacing above the represented surface, uniform in depth, from
-        // the free surface's layers (0.4-0.6 % in some frames at H/dx =
-        // 40; 3-18 % in most of t = 3-17, the phase of a two-step bounce
-        // of the column that the solves' slack sustains: the ignored
-        // at-rest test below). The level wanders with the solve's
+        // the free surface's layers. At H/dx = 40 the steps sampled over
+        // t = 0.7-6.5 are 0.6-1.2 % off; under the force limit most of t
+        // = 3-17 was 3-18 % off, the phase of a two-step bounce of the
+        // column that the pressure limit removed. The level wanders with the solve's
         // slack: at the tolerance 1e-4 of `DFSPH_TANK` the frames swing
         // between 0.4 % and 2.1 % (3.4 % before the gradient moment), the
         // column rising and falling on the bottom wall, which a
@@ -1756,8 +1902,8 @@ mod tests {
             err < 0.01,
             "layer-mean pressure deviates from rho0 g (H - y) by {err:.4} of rho0 g H"
         );
-        // Measured 8.2e-3 sqrt(gH) at t = 2 (1.35e-2 at the tolerance
-        // 1e-4): the settling target 1e-3 is missed (wcsph: 3.5e-4); the
+        // Measured 1.19e-2 sqrt(gH) at t = 2 (8.2e-3 under the force
+        // limit): the settling target 1e-3 is missed (wcsph: 3.5e-4); the
         // column's square lattice rearranges (the ignored test below).
         // Bound: 5e-2.
         assert!(v < 5e-2, "max speed {v:.2e} sqrt(gH) after settling");
@@ -1913,7 +2059,7 @@ mod tests {
         // where it stops at its cap of 100 iterations at 8.5e-4.
         assert!(capped.len() <= 1, "capped at frames {capped:?}");
         assert!(worst <= 5e-4, "density solve ended at {worst:.2e}");
-        // Measured 6.7 % (8.2 % at h/dx = 1.3). The bound: 8 %.
+        // Measured 6.8 % (6.7 % before the one-division non-pressure sweep) (8.2 % at h/dx = 1.3). The bound: 8 %.
         assert!(dev < 0.08, "front deviates by {:.1}%", 100.0 * dev);
     }
 
@@ -1984,9 +2130,11 @@ mod tests {
             );
             assert!(cheb_err <= tol, "{name}: Chebyshev ended at {cheb_err:.2e}");
             assert!(jac_err <= tol, "{name}: Jacobi ended at {jac_err:.2e}");
-            // Measured 4.5 against 16.1 (tank) and 5.4 against 13.6 (dam
-            // break) with the relaxation 2 / hi = 0.40 (at 0.5: 14.3 and
-            // 10.9); the 3D dam break at 1e4 particles: 5.1 against 19.6.
+            // Measured 5.4 against 39.3 (tank) and 4.8 against 10.4 (dam
+            // break) with the relaxation 2 / hi = 0.40 under the pressure
+            // limit of the time step (4.5 against 16.1 and 5.4 against
+            // 13.6 before it; at 0.5: 14.3 and 10.9); the 3D dam break at
+            // 1e4 particles: 5.1 against 19.6.
             assert!(
                 cheb < 0.6 * jac,
                 "{name}: Chebyshev {cheb:.1} iterations per step against Jacobi {jac:.1}"
