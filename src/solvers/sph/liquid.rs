@@ -81,6 +81,15 @@ const PRESSURE_COURANT: f64 = 0.75;
 /// density change rate `(Drho/Dt) / rho0` the divergence-free solve
 /// iterates down to, in 1/s.
 pub const DIVERGENCE_TOLERANCE: f64 = 0.1;
+/// The `hydrostatic_tank` preset's default `method.divergence_tolerance`:
+/// a column at rest breathes on the divergence solve's slack, and its
+/// pressure carries the breathing. With every other setting at its
+/// default, the 2D tank at H/dx = 20 was 11.0 % off (worst frame of t =
+/// 0.5-2) at 0.1/s, 9.5 % at 0.03, 1.57 % at 0.01 and 1.14 % at 0.003. On
+/// the 3D dam break at 1e4 particles 0.01 takes 3.7 + 9.7 density and
+/// divergence iterations per step against 6.0 + 1.0 at 0.1: a flow keeps
+/// [`DIVERGENCE_TOLERANCE`].
+pub const TANK_DIVERGENCE_TOLERANCE: f64 = 0.01;
 
 /// Default `method.h_ratio` (smoothing length over spacing): 1.5 in 2D,
 /// 1.3 in 3D. On the initial lattice the kernel-gradient sum
@@ -276,7 +285,11 @@ impl<const D: usize> LiquidConfig<D> {
                 density_tolerance: m.f64("density_tolerance", 5e-4, Bound::Within(1e-7, 0.1)),
                 divergence_tolerance: m.f64(
                     "divergence_tolerance",
-                    DIVERGENCE_TOLERANCE,
+                    if matches!(preset, Some(Preset::HydrostaticTank { .. })) {
+                        TANK_DIVERGENCE_TOLERANCE
+                    } else {
+                        DIVERGENCE_TOLERANCE
+                    },
                     Bound::Within(1e-7, 1e3),
                 ),
                 max_iterations: m.usize("max_iterations", 100, 2, 100_000),
@@ -1909,6 +1922,21 @@ mod tests {
         assert!(v < 5e-2, "max speed {v:.2e} sqrt(gH) after settling");
         // Every frame's last density solve reached its tolerance (1e-5).
         assert!(worst <= 1e-5, "density solve ended at {worst:.2e}");
+    }
+
+    /// The tank with `dfsph` at its defaults (density tolerance 0.05 %, the
+    /// preset's divergence tolerance [`TANK_DIVERGENCE_TOLERANCE`]): the
+    /// layer-mean pressure of every frame of t = 0.5-2 within 2 %.
+    /// Measured 1.57 %; 11.0 % at the flows' divergence tolerance 0.1/s,
+    /// where the column breathes on the solve's slack.
+    #[test]
+    fn dfsph_hydrostatic_tank_at_the_defaults() {
+        let (err, s) = tank_pressure_error("[method]\npressure = \"dfsph\"", 2.0);
+        eprintln!(
+            "dfsph tank at the defaults: worst frame {err:.4}, dt limit {:?}",
+            s.dt_limit
+        );
+        assert!(err < 0.02, "layer-mean pressure {:.2} % off", 100.0 * err);
     }
 
     /// `dfsph`'s reported pressure ([`dfsph::reported_pressure`]) against
