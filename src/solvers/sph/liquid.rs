@@ -465,7 +465,7 @@ pub struct Liquid<const D: usize> {
     /// `dfsph`: the 99th percentile of `k = p / rho` of the density solve
     /// over the fluid (m^2/s^2), whose square root is the speed of its
     /// pressure time-step limit.
-    k_max: f64,
+    k_p99: f64,
     last_dt: f64,
     dt_limit: &'static str,
     n_fluid: usize,
@@ -617,7 +617,7 @@ impl<const D: usize> Liquid<D> {
             cells,
             nl: NeighbourList::default(),
             a_max: 0.0,
-            k_max: 0.0,
+            k_p99: 0.0,
             last_dt: 0.0,
             n_fluid: layout.fluid.len(),
             df,
@@ -635,7 +635,7 @@ impl<const D: usize> Liquid<D> {
             s.dfsph_densities();
             s.dfsph_forces();
             s.dfsph_pressure_field();
-            s.k_max = s.dfsph_k_p99();
+            s.k_p99 = s.dfsph_k_p99();
         } else {
             s.evaluate();
         }
@@ -704,15 +704,10 @@ impl<const D: usize> Liquid<D> {
     /// fluid (the maximum is single particles' spikes, about twice the
     /// hydrostatic `g H` on the tank). O(fluid) selection in the scratch.
     fn dfsph_k_p99(&mut self) -> f64 {
-        let nf = self.n_fluid;
-        if nf == 0 {
-            return 0.0;
-        }
-        let s = &mut self.scratch;
-        s.clear();
-        s.extend_from_slice(&self.df.kappa[..nf]);
-        let at = (0.99 * (nf - 1) as f64).round() as usize;
-        *s.select_nth_unstable_by(at, f64::total_cmp).1
+        // Negative `k` (no free surface) counts as 0: a limit only where
+        // the percentile is a positive pressure.
+        let k = self.df.kappa[..self.n_fluid].iter().map(|k| k.max(0.0));
+        percentile_abs(k, 0.99, &mut self.scratch)
     }
 
     /// `dfsph`: `p = rho (k + kv)`, the pressure of both solves.
@@ -748,7 +743,7 @@ impl<const D: usize> Liquid<D> {
         };
         let (iterations, density_error) =
             dfsph::solve_density(&g, &ph, &set, &self.rho, dt, &mut self.df, &mut self.vel);
-        self.k_max = self.dfsph_k_p99();
+        self.k_p99 = self.dfsph_k_p99();
         let t2 = std::time::Instant::now();
         self.timings[3] += t2.duration_since(t1).as_secs_f64();
         for ax in 0..D {
@@ -1061,8 +1056,8 @@ impl<const D: usize> Liquid<D> {
         // from t = 3.4). [`PRESSURE_COURANT`] for the margin. A dam break
         // is bound by it only while its largest speed is below `cfl /
         // PRESSURE_COURANT` (0.4) times sqrt(p / rho): its first steps.
-        let pressure = if self.is_dfsph() && self.k_max > 0.0 {
-            PRESSURE_COURANT * h / self.k_max.sqrt()
+        let pressure = if self.is_dfsph() && self.k_p99 > 0.0 {
+            PRESSURE_COURANT * h / self.k_p99.sqrt()
         } else {
             f64::INFINITY
         };
