@@ -205,32 +205,58 @@ pub struct Physics<const D: usize> {
 /// Layout: the fluid is the first `n_fluid` particles, cell-sorted every
 /// step; the walls follow, cell-sorted once (they are static). Only the
 /// fluid has rows (its fluid and wall neighbours, compressed, in the order
-/// of the candidate runs: fluid cells, then wall cells). The walls' rows
-/// (their fluid neighbours, which the wall pressure and the no-slip
-/// velocity read) are the transposed fluid-wall pairs, kept only for the
-/// active walls (those with fluid neighbours), in increasing fluid index:
-/// a wall without fluid neighbours costs nothing per sweep.
+/// of the candidate runs: fluid cells, then wall cells), stored by chunks
+/// of [`ROW_CHUNK`] consecutive rows, each chunk's entries contiguous and
+/// written by the task that finds them (no copy into one array). The
+/// walls' rows (their fluid neighbours, which the wall pressure and the
+/// no-slip velocity read) are the transposed fluid-wall pairs, kept only
+/// for the active walls (those with fluid neighbours), in increasing fluid
+/// index: a wall without fluid neighbours costs nothing per sweep.
 #[derive(Debug, Default)]
 pub struct Pairs {
     /// Number of rows (the fluid).
     rows: usize,
     /// Whether the cells have a periodic axis (minimum-image distances).
     periodic: bool,
-    start: Vec<u32>,
-    j: Vec<u32>,
-    w: Vec<f64>,
-    f: Vec<f64>,
+    /// The rows, [`ROW_CHUNK`] per chunk (kept between steps).
+    chunks: Vec<RowChunk>,
+    /// Number of pairs.
+    total: usize,
     /// The active walls (particle indices, increasing).
     active: Vec<u32>,
     /// Their rows: fluid index and `W` of each pair.
     wall_start: Vec<u32>,
     wall_j: Vec<u32>,
     wall_w: Vec<f64>,
-    /// Build scratch, kept between steps: per chunk of rows its pairs and
-    /// its candidate runs; per (row chunk, wall) the transposition counts.
-    chunks: Vec<Vec<(u32, f64, f64)>>,
-    runs: Vec<Vec<(u32, u32)>>,
+    /// Transposition scratch: per (row chunk, wall) the counts.
     counts: Vec<u32>,
+}
+
+/// [`ROW_CHUNK`] consecutive rows of [`Pairs`] and the scratch of the task
+/// that builds them.
+#[derive(Debug, Default)]
+struct RowChunk {
+    /// Offsets of the rows in `j`, `w`, `f` (one more than the rows).
+    start: Vec<u32>,
+    /// Neighbour index, `W_ij` and `F_ij` of each pair.
+    j: Vec<u32>,
+    w: Vec<f64>,
+    f: Vec<f64>,
+    /// The candidate runs of the current cell.
+    runs: Vec<(u32, u32)>,
+    /// The current row's candidates inside the support (index, squared
+    /// distance), compacted branch-free.
+    kept_j: Vec<u32>,
+    kept_r: Vec<f64>,
+}
+
+impl RowChunk {
+    /// Neighbour indices, `W` and `F` of row `o` of the chunk.
+    #[inline]
+    fn row(&self, o: usize) -> (&[u32], &[f64], &[f64]) {
+        let (lo, hi) = (self.start[o] as usize, self.start[o + 1] as usize);
+        (&self.j[lo..hi], &self.w[lo..hi], &self.f[lo..hi])
+    }
 }
 
 /// Rows per task of [`Pairs::build`]: fixed, so that the pairs do not
@@ -252,8 +278,10 @@ impl Pairs {
     /// of `kernel` and stores `W_ij` and the gradient factor `F_ij`
     /// (`grad W_ij = F_ij (x_i - x_j)`); then transposes the fluid-wall
     /// pairs into the active walls' rows. One parallel pass over the
-    /// candidates (about 3.7 distances per pair in 3D at reach 2, then one
-    /// square root and one kernel evaluation per pair), a copy into the
+    /// candidates (about 4 distances per pair in 3D at reach 2, kept
+    /// without a branch: a quarter pass, and a branch on each mispredicted
+    /// often enough to cost 10 % of the build), one square root and one
+    /// kernel evaluation per pair, written into the task's own chunk of
     /// rows (20 bytes per pair), and a counting sort of the fluid-wall
     /// pairs (O(pairs + walls)). No allocation once sized.
     pub fn build<const D: usize>(
@@ -271,22 +299,29 @@ impl Pairs {
         let rr = kernel.radius() * kernel.radius();
         let n_chunks = nf.div_ceil(ROW_CHUNK);
         if self.chunks.len() < n_chunks {
-            self.chunks.resize_with(n_chunks, Vec::new);
-            self.runs.resize_with(n_chunks, Vec::new);
+            self.chunks.resize_with(n_chunks, RowChunk::default);
         }
-        self.start.resize(nf + 1, 0);
-        self.start[0] = 0;
         let fast = !fluid.any_periodic();
-        self.start[1..]
-            .par_chunks_mut(ROW_CHUNK)
-            .zip(self.chunks[..n_chunks].par_iter_mut())
-            .zip(self.runs[..n_chunks].par_iter_mut())
+        self.chunks[..n_chunks]
+            .par_iter_mut()
             .enumerate()
-            .for_each(|(c, ((counts, buf), runs))| {
-                buf.clear();
+            .for_each(|(c, ch)| {
+                let RowChunk {
+                    start,
+                    j: cols,
+                    w: ws,
+                    f: fs,
+                    runs,
+                    kept_j,
+                    kept_r,
+                } = ch;
+                start.clear();
+                start.push(0);
+                cols.clear();
+                ws.clear();
+                fs.clear();
                 let mut last = usize::MAX;
-                for (o, n) in counts.iter_mut().enumerate() {
-                    let i = c * ROW_CHUNK + o;
+                for i in c * ROW_CHUNK..((c + 1) * ROW_CHUNK).min(nf) {
                     let p: [f64; D] = std::array::from_fn(|a| pos[a][i]);
                     let cell = fluid.sorted_cell(i);
                     if cell != last {
@@ -297,57 +332,49 @@ impl Pairs {
                         walls.for_each_cell_run(cell, |lo, hi| {
                             runs.push(((nf + lo) as u32, (nf + hi) as u32))
                         });
+                        let total: usize = runs.iter().map(|&(lo, hi)| (hi - lo) as usize).sum();
+                        if kept_j.len() < total {
+                            kept_j.resize(total, 0);
+                            kept_r.resize(total, 0.0);
+                        }
                         last = cell;
                     }
-                    let before = buf.len();
+                    let mut k = 0;
                     for &(lo, hi) in runs.iter() {
                         let (lo, hi) = (lo as usize, hi as usize);
                         if fast {
                             run_distances(&p, pos, lo, hi, |j, r| {
-                                if r < rr && j != i {
-                                    let (w, f) = kernel.w_and_grad(r.sqrt());
-                                    buf.push((j as u32, w, f));
-                                }
+                                kept_j[k] = j as u32;
+                                kept_r[k] = r;
+                                k += usize::from(r < rr && j != i);
                             });
                         } else {
                             for (j, _) in pos[0].iter().enumerate().take(hi).skip(lo) {
                                 let q: [f64; D] = std::array::from_fn(|a| pos[a][j]);
                                 let r: f64 = fluid.delta(&p, &q).iter().map(|x| x * x).sum();
-                                if r < rr && j != i {
-                                    let (w, f) = kernel.w_and_grad(r.sqrt());
-                                    buf.push((j as u32, w, f));
-                                }
+                                kept_j[k] = j as u32;
+                                kept_r[k] = r;
+                                k += usize::from(r < rr && j != i);
                             }
                         }
                     }
-                    *n = (buf.len() - before) as u32;
+                    cols.extend_from_slice(&kept_j[..k]);
+                    for &r in &kept_r[..k] {
+                        let (w, f) = kernel.w_and_grad(r.sqrt());
+                        ws.push(w);
+                        fs.push(f);
+                    }
+                    start.push(cols.len() as u32);
                 }
             });
-        for i in 0..nf {
-            self.start[i + 1] += self.start[i];
-        }
-        let total = self.start[nf] as usize;
-        self.j.resize(total, 0);
-        self.w.resize(total, 0.0);
-        self.f.resize(total, 0.0);
-        let out = RowsOut(
-            self.j.as_mut_ptr(),
-            self.w.as_mut_ptr(),
-            self.f.as_mut_ptr(),
-        );
-        let start = &self.start;
-        self.chunks[..n_chunks]
-            .par_iter()
-            .enumerate()
-            .for_each(|(c, buf)| {
-                let at = start[c * ROW_CHUNK] as usize;
-                for (k, &(j, w, f)) in buf.iter().enumerate() {
-                    // SAFETY: chunk c owns the entries of its rows,
-                    // [start[first row], start[last row + 1]).
-                    unsafe { out.write(at + k, j, w, f) };
-                }
-            });
+        self.total = self.chunks[..n_chunks].iter().map(|c| c.j.len()).sum();
         self.transpose_walls(nf, np - nf);
+    }
+
+    /// Neighbour indices, `W` and `F` of fluid particle `i`'s row.
+    #[inline]
+    fn row(&self, i: usize) -> (&[u32], &[f64], &[f64]) {
+        self.chunks[i / ROW_CHUNK].row(i % ROW_CHUNK)
     }
 
     /// The active walls' rows from the fluid-wall pairs: a counting sort
@@ -358,24 +385,24 @@ impl Pairs {
         let chunk = nf.div_ceil(WALL_CHUNKS).max(1);
         self.counts.clear();
         self.counts.resize(WALL_CHUNKS * nw.max(1), 0);
-        let (start, cols) = (&self.start[..], &self.j[..]);
-        // Calls `f(i, k, b)` for the pairs `k` of rows `i` of chunk `c`
-        // with a wall, `b` the wall's index among the walls.
+        // Calls `f(i, w, b)` for the pairs of rows `i` of chunk `c` with a
+        // wall, `w` the pair's kernel value, `b` the wall's index among
+        // the walls.
         fn for_rows(
-            (start, cols, nf, chunk): (&[u32], &[u32], usize, usize),
+            (chunks, nf, chunk): (&[RowChunk], usize, usize),
             c: usize,
-            mut f: impl FnMut(usize, usize, usize),
+            mut f: impl FnMut(usize, f64, usize),
         ) {
             for i in (c * chunk).min(nf)..((c + 1) * chunk).min(nf) {
-                let lo = start[i] as usize;
-                for (k, &j) in cols[lo..start[i + 1] as usize].iter().enumerate() {
+                let (cols, ws, _) = chunks[i / ROW_CHUNK].row(i % ROW_CHUNK);
+                for (&j, &w) in cols.iter().zip(ws) {
                     if j as usize >= nf {
-                        f(i, lo + k, j as usize - nf);
+                        f(i, w, j as usize - nf);
                     }
                 }
             }
         }
-        let rows = (start, cols, nf, chunk);
+        let rows = (&self.chunks[..], nf, chunk);
         if nw > 0 {
             self.counts
                 .par_chunks_mut(nw)
@@ -402,56 +429,34 @@ impl Pairs {
         self.wall_j.resize(acc as usize, 0);
         self.wall_w.resize(acc as usize, 0.0);
         let out = WallRowsOut(self.wall_j.as_mut_ptr(), self.wall_w.as_mut_ptr());
-        let w = &self.w;
         if nw > 0 {
             self.counts
                 .par_chunks_mut(nw)
                 .enumerate()
                 .for_each(|(c, offsets)| {
-                    for_rows(rows, c, |i, k, b| {
+                    for_rows(rows, c, |i, w, b| {
                         // SAFETY: each (chunk, wall) owns the disjoint
                         // range [offsets[b], offsets[b] + its count).
-                        unsafe { out.write(offsets[b] as usize, i as u32, w[k]) };
+                        unsafe { out.write(offsets[b] as usize, i as u32, w) };
                         offsets[b] += 1;
                     })
                 });
         }
     }
 
-    /// Number of pairs of the fluid's rows.
+    /// Number of pairs.
     pub fn len(&self) -> usize {
-        self.j.len()
+        self.total
     }
 
     /// Whether there are no pairs.
     pub fn is_empty(&self) -> bool {
-        self.j.is_empty()
+        self.total == 0
     }
 
     /// Number of active walls (with fluid neighbours).
     pub fn n_active_walls(&self) -> usize {
         self.active.len()
-    }
-}
-
-/// The outputs of [`Pairs::build`], shared by its threads, which write
-/// disjoint rows.
-#[derive(Clone, Copy)]
-struct RowsOut(*mut u32, *mut f64, *mut f64);
-// SAFETY: used only to write disjoint rows from different threads.
-unsafe impl Send for RowsOut {}
-unsafe impl Sync for RowsOut {}
-
-impl RowsOut {
-    /// # Safety
-    /// `k` is in bounds and no other thread writes entry `k`.
-    #[inline]
-    unsafe fn write(self, k: usize, j: u32, w: f64, f: f64) {
-        unsafe {
-            *self.0.add(k) = j;
-            *self.1.add(k) = w;
-            *self.2.add(k) = f;
-        }
     }
 }
 
@@ -534,8 +539,8 @@ impl<const D: usize> Geometry<'_, D> {
     fn for_pairs(&self, i: usize, mut f: impl FnMut(usize, [f64; D], f64, f64)) {
         let xi = self.point(i);
         let p = self.pairs;
-        let (lo, hi) = (p.start[i] as usize, p.start[i + 1] as usize);
-        let rows = p.j[lo..hi].iter().zip(&p.w[lo..hi]).zip(&p.f[lo..hi]);
+        let (cols, ws, fs) = p.row(i);
+        let rows = cols.iter().zip(ws).zip(fs);
         if p.periodic {
             for ((&j, &w), &g) in rows {
                 let j = j as usize;
@@ -1375,7 +1380,135 @@ pub fn lattice_spectral_radius<const D: usize>(kernel: &FixedKernel, dx: f64) ->
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::core::rng::SplitMix64;
     use crate::core::sph_kernels::KernelKind;
+
+    /// Builds [`Pairs`] for `nf` fluid and `nw` wall particles in the unit
+    /// box (uniform, or with half the fluid in a cluster of radius about
+    /// 0.05 about the centre), cell-sorted as the liquid sorts them, and
+    /// checks every row against brute force over all particles: the same
+    /// neighbours within the support (minimum image on periodic axes),
+    /// each with `W` and `F` of the kernel at its distance; and every
+    /// active wall's row lists exactly the fluid particles that have it as
+    /// a neighbour, in increasing index, with their `W`.
+    fn check_pairs<const D: usize>(periodic: [bool; D], reach: usize, clustered: bool) {
+        let (nf, nw) = (700, 400);
+        let kernel = FixedKernel::new(KernelKind::WendlandC2, D, 0.05);
+        let radius = kernel.radius();
+        let mut rng = SplitMix64::new(11 + reach as u64 + u64::from(clustered));
+        let mut pos: [Vec<f64>; D] = std::array::from_fn(|_| vec![0.0; nf + nw]);
+        for k in 0..nf + nw {
+            for (a, x) in pos.iter_mut().enumerate() {
+                let v = if clustered && k < nf / 2 {
+                    0.5 + 0.05 * rng.normal()
+                } else {
+                    rng.uniform(0.0, 1.0)
+                };
+                x[k] = if periodic[a] {
+                    v.rem_euclid(1.0)
+                } else {
+                    v.clamp(0.0, 1.0)
+                };
+            }
+        }
+        let mut fluid = CellList::with_reach([0.0; D], [1.0; D], radius, periodic, reach).unwrap();
+        let mut walls = fluid.clone();
+        let mut scratch = Vec::new();
+        fluid.sort_slices(std::array::from_fn(|a| &pos[a][..nf]));
+        for x in pos.iter_mut() {
+            fluid.permute_prefix(x, &mut scratch);
+        }
+        fluid.adopt_order();
+        walls.sort_slices(std::array::from_fn(|a| &pos[a][nf..]));
+        for x in pos.iter_mut() {
+            walls.permute_prefix(&mut x[nf..], &mut scratch);
+        }
+        walls.adopt_order();
+        let mut pairs = Pairs::default();
+        pairs.build(&pos, nf, &fluid, &walls, kernel);
+        let point = |i: usize| -> [f64; D] { std::array::from_fn(|a| pos[a][i]) };
+        let dist = |i: usize, j: usize| -> f64 {
+            let (p, q) = (point(i), point(j));
+            (0..D)
+                .map(|a| {
+                    let d = p[a] - q[a];
+                    let d = if periodic[a] { d - d.round() } else { d };
+                    d * d
+                })
+                .sum::<f64>()
+                .sqrt()
+        };
+        let mut total = 0;
+        let mut wall_rows: Vec<Vec<(u32, f64)>> = vec![Vec::new(); nw];
+        for i in 0..nf {
+            let want: Vec<(usize, f64)> = (0..nf + nw)
+                .filter(|&j| j != i)
+                .map(|j| (j, dist(i, j)))
+                .filter(|&(_, r)| r < radius)
+                .collect();
+            let (cols, ws, fs) = pairs.row(i);
+            let mut got: Vec<(usize, f64, f64)> = cols
+                .iter()
+                .zip(ws)
+                .zip(fs)
+                .map(|((&j, &w), &f)| (j as usize, w, f))
+                .collect();
+            got.sort_by_key(|g| g.0);
+            assert_eq!(
+                got.iter().map(|g| g.0).collect::<Vec<_>>(),
+                want.iter().map(|w| w.0).collect::<Vec<_>>(),
+                "row {i}"
+            );
+            for (&(j, w, f), &(_, r)) in got.iter().zip(&want) {
+                let (w0, f0) = kernel.w_and_grad(r);
+                assert!(
+                    (w - w0).abs() <= 1e-12 * w0.abs().max(1.0),
+                    "W of ({i}, {j})"
+                );
+                assert!(
+                    (f - f0).abs() <= 1e-10 * f0.abs().max(1.0),
+                    "F of ({i}, {j})"
+                );
+                if j >= nf {
+                    wall_rows[j - nf].push((i as u32, w));
+                }
+            }
+            total += want.len();
+        }
+        assert_eq!(pairs.len(), total);
+        let active: Vec<u32> = (0..nw)
+            .filter(|&b| !wall_rows[b].is_empty())
+            .map(|b| (nf + b) as u32)
+            .collect();
+        assert_eq!(pairs.active, active);
+        for (k, &b) in pairs.active.iter().enumerate() {
+            let (lo, hi) = (
+                pairs.wall_start[k] as usize,
+                pairs.wall_start[k + 1] as usize,
+            );
+            let want = &wall_rows[b as usize - nf];
+            assert_eq!(
+                &pairs.wall_j[lo..hi],
+                want.iter().map(|x| x.0).collect::<Vec<_>>()
+            );
+            assert_eq!(
+                &pairs.wall_w[lo..hi],
+                want.iter().map(|x| x.1).collect::<Vec<_>>()
+            );
+        }
+    }
+
+    /// [`Pairs::build`] against brute force (`check_pairs`): uniform and
+    /// clustered particles, 3D at reach 1 and 2, and 2D with a periodic
+    /// axis (the minimum-image path).
+    #[test]
+    fn pairs_match_brute_force() {
+        for clustered in [false, true] {
+            check_pairs::<3>([false; 3], 1, clustered);
+            check_pairs::<3>([false; 3], 2, clustered);
+            check_pairs::<2>([true, false], 2, clustered);
+        }
+    }
 
     /// The kernel gradients `(j, grad W_ij)` of every particle of a
     /// periodic `n x n` lattice of unit spacing. Brute force over all pairs.
