@@ -310,6 +310,42 @@ pub fn accuracy(quick: bool) -> Vec<Sweep> {
                 .collect(),
         });
     }
+    // sph3d: the same front for dfsph at its default support (Wendland C2,
+    // h/dx = 1.3, about 74 neighbours) and at SPlisHSPlasH's (cubic
+    // spline, h/dx = 1.0, about 33): the pairs per step against the front.
+    let dh3: &[f64] = if quick {
+        &[0.125]
+    } else {
+        &[0.125, 1.0 / 12.0, 1.0 / 17.0, 1.0 / 24.0]
+    };
+    for (label, kernel) in [
+        ("dfsph", ""),
+        (
+            "dfsph cubic h/dx 1.0",
+            "kernel = \"cubic_spline\"\nh_ratio = 1.0\n",
+        ),
+    ] {
+        out.push(Sweep {
+            case: "dam_break_front_3d",
+            solver: "sph3d",
+            method: label.to_string(),
+            error_key: "front_deviation",
+            measure: Some(front_deviation),
+            variable: "h",
+            expected_order: None,
+            runs: dh3
+                .iter()
+                .map(|&h| {
+                    let scene = format!(
+                        "name = \"bench dam break 3d\"\nsolver = \"sph3d\"\npreset = \"dam_break\"\n\
+                         [params]\na = 1.0\n[resolution]\nh = {h}\n[method]\npressure = \"dfsph\"\n{kernel}\
+                         [time]\nend = 0.8\n[output]\nevery = 0.02\n"
+                    );
+                    (h, "a=1 depth=1".to_string(), scene)
+                })
+                .collect(),
+        });
+    }
     out
 }
 
