@@ -466,6 +466,9 @@ pub struct Liquid<const D: usize> {
     /// over the fluid (m^2/s^2), whose square root is the speed of its
     /// pressure time-step limit.
     k_p99: f64,
+    /// `dfsph`: the fewest neighbours (self included) of a particle in the
+    /// divergence solve, 60 % of a full lattice support's.
+    min_neighbours: usize,
     last_dt: f64,
     dt_limit: &'static str,
     n_fluid: usize,
@@ -618,6 +621,8 @@ impl<const D: usize> Liquid<D> {
             nl: NeighbourList::default(),
             a_max: 0.0,
             k_p99: 0.0,
+            min_neighbours: (0.6 * dfsph::lattice_neighbours::<D>(&kernel, config.dx) as f64).ceil()
+                as usize,
             last_dt: 0.0,
             n_fluid: layout.fluid.len(),
             df,
@@ -648,7 +653,6 @@ impl<const D: usize> Liquid<D> {
 
     fn dfsph_physics(&self) -> dfsph::Physics<D> {
         let free_surface = self.config.preset.has_gravity();
-        let full = dfsph::lattice_neighbours::<D>(&self.kernel, self.config.dx);
         dfsph::Physics {
             m: self.mass,
             rho0: self.config.rho0,
@@ -657,7 +661,7 @@ impl<const D: usize> Liquid<D> {
             c_av: self.config.c0,
             g: self.config.gravity(self.t),
             free_surface,
-            min_neighbours: (0.6 * full as f64).ceil() as usize,
+            min_neighbours: self.min_neighbours,
             n_fluid: self.n_fluid,
         }
     }
@@ -1876,20 +1880,33 @@ mod tests {
         let h = 0.05;
         let sc = scene("sph2d", "hydrostatic_tank", h, 2.0, DFSPH_TANK_TIGHT);
         let mut s = Liquid::<2>::new(LiquidConfig::<2>::from_scene(&sc).unwrap());
-        let (it, div, worst) = dfsph_run(&mut s, 2.0, 0.1);
+        // One run in the frames of `tank_pressure_error` (every 0.25): the
+        // worst layer-mean error from t = 0.5 on, the frames' iterations.
+        let (mut err, mut it, mut div, mut worst) = (0.0f64, 0.0, 0.0, 0.0f64);
+        for k in 1..=8 {
+            let t = 0.25 * k as f64;
+            let frames = run_to(&mut s, vec![0.0, t]);
+            let d = &frames.last().unwrap().1;
+            it += d.get("iterations").unwrap() / 8.0;
+            div += d.get("divergence_iterations").unwrap() / 8.0;
+            worst = worst.max(d.get("density_solve_error").unwrap());
+            if k >= 2 {
+                err = err.max(hydrostatic_error(&s).0);
+            }
+        }
         let (err_end, single) = hydrostatic_error(&s);
         let v = s.max_speed() / (9.81f64).sqrt();
-        let (err, _) = tank_pressure_error(DFSPH_TANK_TIGHT, 2.0);
         eprintln!(
             "dfsph hydrostatic tank 2D H/dx = {}: layer-mean pressure error {err:.4} of rho0 g H (worst frame of t = 0.5-2; {err_end:.4} at t = 2, single particles {single:.4}), max speed {v:.2e} sqrt(gH), iterations {it:.1} + {div:.1}, worst solve error {worst:.2e}, dt limit {:?}",
             1.0 / h,
             s.dt_limit
         );
         // Measured: worst frame 0.0096 (t = 0.5; frames of t = 0.5-2: 0.96,
-        // 0.90, 0.91, 0.87, 0.76, 0.67, 0.70 %), 0.0066 at t = 2 with
-        // single particles at 0.0156, 41.5 density iterations per step
-        // under the pressure limit of the time step (0.89-0.63 % and 19.4
-        // under the force limit, 0.0216 s against 0.018 now); layer mean
+        // 0.90, 0.91, 0.87, 0.76, 0.67, 0.70 %), 0.0070 at t = 2 with
+        // single particles at 0.0158, 66.6 density iterations in the
+        // frames' last steps (41.5 over frames of 0.1) under the pressure
+        // limit of the time step (0.89-0.63 % and 19.4 under the force
+        // limit, 0.0216 s against 0.018 now); layer mean
         // against the surface the particles represent, at H/dx = 20
         // (wcsph: 0.2 %). Two parts,
         // found at a density tolerance of 1e-6 (converged, 0.0125-0.013
@@ -1910,7 +1927,7 @@ mod tests {
             err < 0.01,
             "layer-mean pressure deviates from rho0 g (H - y) by {err:.4} of rho0 g H"
         );
-        // Measured 1.19e-2 sqrt(gH) at t = 2 (8.2e-3 under the force
+        // Measured 1.17e-2 sqrt(gH) at t = 2 (8.2e-3 under the force
         // limit): the settling target 1e-3 is missed (wcsph: 3.5e-4); the
         // column's square lattice rearranges (the ignored test below).
         // Bound: 5e-2.
