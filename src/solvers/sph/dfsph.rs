@@ -454,6 +454,11 @@ impl Pairs {
         self.total == 0
     }
 
+    /// Number of fluid-wall pairs (the entries of the walls' rows).
+    pub fn wall_pairs(&self) -> usize {
+        self.wall_j.len()
+    }
+
     /// Number of active walls (with fluid neighbours).
     pub fn n_active_walls(&self) -> usize {
         self.active.len()

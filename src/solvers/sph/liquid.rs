@@ -385,17 +385,27 @@ impl<const D: usize> Configured for LiquidConfig<D> {
     fn estimate(&self) -> Estimate {
         let l: Layout<D> = self.preset.layout(self.dx, self.layers);
         let n = l.fluid.len() + l.walls.len();
+        let dfsph = matches!(self.pressure, Pressure::Dfsph(_));
+        // The neighbours of a particle inside the fluid.
+        let kernel = FixedKernel::new(self.kernel, D, self.h_ratio * self.dx);
+        let full = dfsph::lattice_neighbours::<D>(&kernel, self.dx) as u64 - 1;
+        let pair_bytes = if dfsph {
+            // The fluid's rows (index, W and F: 20 bytes a pair) and the
+            // walls' transposed rows (index and W), at most one per pair.
+            l.fluid.len() as u64 * full * (20 + 12)
+        } else {
+            // The neighbour list: an index per neighbour within the 5 %
+            // skin (1.16x the pairs) for the fluid's rows, and the walls'
+            // rows (their fluid neighbours), at most as many.
+            l.fluid.len() as u64 * full * 4 * 116 / 100 * 2
+        };
         Estimate {
             particles: n,
             // dfsph adds its factor, two pressures, increment, rate,
             // velocity change and flag.
             state_bytes: n as u64
-                * (8 * (6 * D as u64 + 8)
-                    + if matches!(self.pressure, Pressure::Dfsph(_)) {
-                        8 * (5 + D as u64) + 1
-                    } else {
-                        0
-                    }),
+                * (8 * (6 * D as u64 + 8) + if dfsph { 8 * (5 + D as u64) + 1 } else { 0 })
+                + pair_bytes,
         }
     }
 
@@ -2187,6 +2197,52 @@ mod tests {
         let sc = Scene::parse(include_str!("../../../scenes/dam_break_2d_dfsph.toml")).unwrap();
         let c = LiquidConfig::<2>::from_scene(&sc).unwrap();
         assert!(matches!(c.pressure, Pressure::Dfsph(_)), "{:?}", c.pressure);
+    }
+
+    /// The memory estimate counts the neighbour storage: after a few steps
+    /// of a dam break (3D `dfsph`, 2D `wcsph`) the pairs held (dfsph's rows
+    /// at 20 bytes a pair and the walls' at 12, wcsph's list at 4 bytes an
+    /// entry) are within the estimate's pair part, which is at most 2.5x
+    /// them. Before, the estimate left them out: at 1e5 fluid particles
+    /// the dfsph pairs were about twice the rest of the state.
+    #[test]
+    fn estimate_counts_the_pairs() {
+        for (solver, extra) in [("sph3d", DFSPH), ("sph2d", "")] {
+            let sc = scene(solver, "dam_break", 0.125, 0.1, extra);
+            let (estimate, held) = if solver == "sph3d" {
+                let c = LiquidConfig::<3>::from_scene(&sc).unwrap();
+                let e = c.estimate();
+                let mut s = Liquid::<3>::new(c);
+                run_to(&mut s, vec![0.0, 0.1]);
+                let p = &s.pairs;
+                (e, 20 * p.len() + 12 * p.wall_pairs())
+            } else {
+                let c = LiquidConfig::<2>::from_scene(&sc).unwrap();
+                let e = c.estimate();
+                let mut s = Liquid::<2>::new(c);
+                run_to(&mut s, vec![0.0, 0.1]);
+                (e, 4 * s.nl.indices().len())
+            };
+            let n = estimate.particles as u64;
+            let d = if solver == "sph3d" { 3 } else { 2 };
+            let state = n
+                * (8 * (6 * d + 8)
+                    + if solver == "sph3d" {
+                        8 * (5 + d) + 1
+                    } else {
+                        0
+                    });
+            let pairs = estimate.state_bytes - state;
+            eprintln!(
+                "{solver}: pairs held {held} bytes, estimated {pairs} ({:.2}x)",
+                pairs as f64 / held as f64
+            );
+            assert!(pairs >= held as u64, "{solver}: {pairs} < {held}");
+            assert!(
+                pairs as f64 <= 2.5 * held as f64,
+                "{solver}: {pairs} > 2.5 x {held}"
+            );
+        }
     }
 
     #[test]
