@@ -289,26 +289,12 @@ pub fn accuracy(quick: bool) -> Vec<Sweep> {
         &[0.125, 0.0625, 0.03125]
     };
     for pressure in ["wcsph", "dfsph"] {
-        out.push(Sweep {
-            case: "dam_break_front",
-            solver: "sph2d",
-            method: pressure.to_string(),
-            error_key: "front_deviation",
-            measure: Some(front_deviation),
-            variable: "h",
-            expected_order: None,
-            runs: dh
-                .iter()
-                .map(|&h| {
-                    let scene = format!(
-                        "name = \"bench dam break\"\nsolver = \"sph2d\"\npreset = \"dam_break\"\n\
-                         [params]\na = 1.0\n[resolution]\nh = {h}\n[method]\npressure = \"{pressure}\"\n\
-                         [time]\nend = 0.8\n[output]\nevery = 0.02\n"
-                    );
-                    (h, "a=1".to_string(), scene)
-                })
-                .collect(),
-        });
+        let keys = format!("pressure = \"{pressure}\"\n");
+        out.push(front_sweep(
+            ("dam_break_front", "sph2d", pressure),
+            ("bench dam break", &keys, "a=1"),
+            dh,
+        ));
     }
     // sph3d: the same front for dfsph at its default support (Wendland C2,
     // h/dx = 1.3, about 74 neighbours) and at SPlisHSPlasH's (cubic
@@ -318,35 +304,50 @@ pub fn accuracy(quick: bool) -> Vec<Sweep> {
     } else {
         &[0.125, 1.0 / 12.0, 1.0 / 17.0, 1.0 / 24.0]
     };
-    for (label, kernel) in [
-        ("dfsph", ""),
+    for (label, keys) in [
+        ("dfsph", "pressure = \"dfsph\"\n"),
         (
             "dfsph cubic h/dx 1.0",
-            "kernel = \"cubic_spline\"\nh_ratio = 1.0\n",
+            "pressure = \"dfsph\"\nkernel = \"cubic_spline\"\nh_ratio = 1.0\n",
         ),
     ] {
-        out.push(Sweep {
-            case: "dam_break_front_3d",
-            solver: "sph3d",
-            method: label.to_string(),
-            error_key: "front_deviation",
-            measure: Some(front_deviation),
-            variable: "h",
-            expected_order: None,
-            runs: dh3
-                .iter()
-                .map(|&h| {
-                    let scene = format!(
-                        "name = \"bench dam break 3d\"\nsolver = \"sph3d\"\npreset = \"dam_break\"\n\
-                         [params]\na = 1.0\n[resolution]\nh = {h}\n[method]\npressure = \"dfsph\"\n{kernel}\
-                         [time]\nend = 0.8\n[output]\nevery = 0.02\n"
-                    );
-                    (h, "a=1 depth=1".to_string(), scene)
-                })
-                .collect(),
-        });
+        out.push(front_sweep(
+            ("dam_break_front_3d", "sph3d", label),
+            ("bench dam break 3d", keys, "a=1 depth=1"),
+            dh3,
+        ));
     }
     out
+}
+
+/// The dam-break front sweep of `solver` against Martin & Moyce (column
+/// width a = 1, to t = 0.8, frames of 0.02) over the spacings `hs`: the
+/// scene named `name` with the `[method]` keys `keys`, `knobs` its row's.
+fn front_sweep(
+    (case, solver, label): (&'static str, &'static str, &str),
+    (name, keys, knobs): (&str, &str, &str),
+    hs: &[f64],
+) -> Sweep {
+    Sweep {
+        case,
+        solver,
+        method: label.to_string(),
+        error_key: "front_deviation",
+        measure: Some(front_deviation),
+        variable: "h",
+        expected_order: None,
+        runs: hs
+            .iter()
+            .map(|&h| {
+                let scene = format!(
+                    "name = \"{name}\"\nsolver = \"{solver}\"\npreset = \"dam_break\"\n\
+                     [params]\na = 1.0\n[resolution]\nh = {h}\n[method]\n{keys}\
+                     [time]\nend = 0.8\n[output]\nevery = 0.02\n"
+                );
+                (h, knobs.to_string(), scene)
+            })
+            .collect(),
+    }
 }
 
 /// Random placements of the ellipse per resolution.

@@ -159,6 +159,24 @@ pub fn configure<const D: usize>(scene: &Scene) -> Result<Box<dyn Configured>, S
 }
 
 impl<const D: usize> LiquidConfig<D> {
+    /// The memory of the neighbour storage for `n_fluid` fluid particles,
+    /// each with the neighbours of a particle inside a full lattice
+    /// support (an upper bound, for the memory guard): `dfsph`'s rows
+    /// (index, W and F: 20 bytes a pair) and the walls' transposed rows
+    /// (index and W), at most one per pair; `wcsph`'s neighbour list, an
+    /// index per neighbour within the 5 % skin (1.16x the pairs) for the
+    /// fluid's rows, and the walls' rows (their fluid neighbours), at most
+    /// as many.
+    fn pair_bytes(&self, n_fluid: usize) -> u64 {
+        let kernel = FixedKernel::new(self.kernel, D, self.h_ratio * self.dx);
+        let full = dfsph::lattice_neighbours::<D>(&kernel, self.dx) as u64 - 1;
+        if matches!(self.pressure, Pressure::Dfsph(_)) {
+            n_fluid as u64 * full * (20 + 12)
+        } else {
+            n_fluid as u64 * full * 4 * 116 / 100 * 2
+        }
+    }
+
     /// Validates `[params]`, `[method]`, the time section and the fields.
     pub fn from_scene(scene: &Scene) -> Result<Self, SceneError> {
         let errors = Errors::default();
@@ -386,26 +404,13 @@ impl<const D: usize> Configured for LiquidConfig<D> {
         let l: Layout<D> = self.preset.layout(self.dx, self.layers);
         let n = l.fluid.len() + l.walls.len();
         let dfsph = matches!(self.pressure, Pressure::Dfsph(_));
-        // The neighbours of a particle inside the fluid.
-        let kernel = FixedKernel::new(self.kernel, D, self.h_ratio * self.dx);
-        let full = dfsph::lattice_neighbours::<D>(&kernel, self.dx) as u64 - 1;
-        let pair_bytes = if dfsph {
-            // The fluid's rows (index, W and F: 20 bytes a pair) and the
-            // walls' transposed rows (index and W), at most one per pair.
-            l.fluid.len() as u64 * full * (20 + 12)
-        } else {
-            // The neighbour list: an index per neighbour within the 5 %
-            // skin (1.16x the pairs) for the fluid's rows, and the walls'
-            // rows (their fluid neighbours), at most as many.
-            l.fluid.len() as u64 * full * 4 * 116 / 100 * 2
-        };
         Estimate {
             particles: n,
             // dfsph adds its factor, two pressures, increment, rate,
             // velocity change and flag.
             state_bytes: n as u64
                 * (8 * (6 * D as u64 + 8) + if dfsph { 8 * (5 + D as u64) + 1 } else { 0 })
-                + pair_bytes,
+                + self.pair_bytes(l.fluid.len()),
         }
     }
 
@@ -1488,24 +1493,25 @@ mod tests {
     /// Runs a tank of depth 1 at H/dx = 20 to `end` with frames every
     /// 0.25; returns the largest layer-mean pressure error over the
     /// frames from t = 0.5 on, and the final state.
-    fn tank_pressure_error(method: &str, end: f64) -> (f64, Liquid<2>) {
+    fn tank_pressure_error(method: &str, end: f64) -> (f64, Liquid<2>, Vec<Diagnostics>) {
         let sc = scene("sph2d", "hydrostatic_tank", 0.05, end, method);
         let mut s = Liquid::<2>::new(LiquidConfig::<2>::from_scene(&sc).unwrap());
         let mut worst: f64 = 0.0;
+        let mut frames = Vec::new();
         let mut t = 0.0;
         while t < end - 1e-9 {
             t += 0.25;
-            run_to(&mut s, vec![0.0, t]);
+            frames.push(run_to(&mut s, vec![0.0, t]).pop().unwrap().1);
             if t >= 0.5 - 1e-9 {
                 worst = worst.max(hydrostatic_error(&s).0);
             }
         }
-        (worst, s)
+        (worst, s, frames)
     }
 
     #[test]
     fn hydrostatic_tank_pressure_follows_depth() {
-        let (err, s) = tank_pressure_error("", 1.0);
+        let (err, s, _) = tank_pressure_error("", 1.0);
         let (_, single) = hydrostatic_error(&s);
         let v = s.max_speed() / (9.81f64).sqrt();
         eprintln!(
@@ -1888,22 +1894,16 @@ mod tests {
     #[test]
     fn dfsph_hydrostatic_tank() {
         let h = 0.05;
-        let sc = scene("sph2d", "hydrostatic_tank", h, 2.0, DFSPH_TANK_TIGHT);
-        let mut s = Liquid::<2>::new(LiquidConfig::<2>::from_scene(&sc).unwrap());
-        // One run in the frames of `tank_pressure_error` (every 0.25): the
-        // worst layer-mean error from t = 0.5 on, the frames' iterations.
-        let (mut err, mut it, mut div, mut worst) = (0.0f64, 0.0, 0.0, 0.0f64);
-        for k in 1..=8 {
-            let t = 0.25 * k as f64;
-            let frames = run_to(&mut s, vec![0.0, t]);
-            let d = &frames.last().unwrap().1;
-            it += d.get("iterations").unwrap() / 8.0;
-            div += d.get("divergence_iterations").unwrap() / 8.0;
-            worst = worst.max(d.get("density_solve_error").unwrap());
-            if k >= 2 {
-                err = err.max(hydrostatic_error(&s).0);
-            }
-        }
+        // The worst layer-mean error of the frames from t = 0.5 on, and the
+        // frames' last steps.
+        let (err, s, frames) = tank_pressure_error(DFSPH_TANK_TIGHT, 2.0);
+        let mean =
+            |k: &str| frames.iter().map(|d| d.get(k).unwrap()).sum::<f64>() / frames.len() as f64;
+        let (it, div) = (mean("iterations"), mean("divergence_iterations"));
+        let worst = frames
+            .iter()
+            .map(|d| d.get("density_solve_error").unwrap())
+            .fold(0.0, f64::max);
         let (err_end, single) = hydrostatic_error(&s);
         let v = s.max_speed() / (9.81f64).sqrt();
         eprintln!(
@@ -1953,7 +1953,7 @@ mod tests {
     /// where the column breathes on the solve's slack.
     #[test]
     fn dfsph_hydrostatic_tank_at_the_defaults() {
-        let (err, s) = tank_pressure_error("[method]\npressure = \"dfsph\"", 2.0);
+        let (err, s, _) = tank_pressure_error("[method]\npressure = \"dfsph\"", 2.0);
         eprintln!(
             "dfsph tank at the defaults: worst frame {err:.4}, dt limit {:?}",
             s.dt_limit
@@ -2209,38 +2209,34 @@ mod tests {
     fn estimate_counts_the_pairs() {
         for (solver, extra) in [("sph3d", DFSPH), ("sph2d", "")] {
             let sc = scene(solver, "dam_break", 0.125, 0.1, extra);
-            let (estimate, held) = if solver == "sph3d" {
+            // The estimate's pair part, the pairs held, and whether the
+            // estimate holds the pair part beside positions and velocities.
+            let (estimate, held, whole) = if solver == "sph3d" {
                 let c = LiquidConfig::<3>::from_scene(&sc).unwrap();
                 let e = c.estimate();
-                let mut s = Liquid::<3>::new(c);
+                let mut s = Liquid::<3>::new(c.clone());
                 run_to(&mut s, vec![0.0, 0.1]);
-                let p = &s.pairs;
-                (e, 20 * p.len() + 12 * p.wall_pairs())
+                let (pairs, p) = (c.pair_bytes(s.n_fluid), &s.pairs);
+                let whole = e.state_bytes >= pairs + 16 * 3 * e.particles as u64;
+                (pairs, 20 * p.len() + 12 * p.wall_pairs(), whole)
             } else {
                 let c = LiquidConfig::<2>::from_scene(&sc).unwrap();
                 let e = c.estimate();
-                let mut s = Liquid::<2>::new(c);
+                let mut s = Liquid::<2>::new(c.clone());
                 run_to(&mut s, vec![0.0, 0.1]);
-                (e, 4 * s.nl.indices().len())
+                let pairs = c.pair_bytes(s.n_fluid);
+                let whole = e.state_bytes >= pairs + 16 * 2 * e.particles as u64;
+                (pairs, 4 * s.nl.indices().len(), whole)
             };
-            let n = estimate.particles as u64;
-            let d = if solver == "sph3d" { 3 } else { 2 };
-            let state = n
-                * (8 * (6 * d + 8)
-                    + if solver == "sph3d" {
-                        8 * (5 + d) + 1
-                    } else {
-                        0
-                    });
-            let pairs = estimate.state_bytes - state;
+            assert!(whole, "{solver}: the estimate leaves out the pairs");
             eprintln!(
-                "{solver}: pairs held {held} bytes, estimated {pairs} ({:.2}x)",
-                pairs as f64 / held as f64
+                "{solver}: pairs held {held} bytes, estimated {estimate} ({:.2}x)",
+                estimate as f64 / held as f64
             );
-            assert!(pairs >= held as u64, "{solver}: {pairs} < {held}");
+            assert!(estimate >= held as u64, "{solver}: {estimate} < {held}");
             assert!(
-                pairs as f64 <= 2.5 * held as f64,
-                "{solver}: {pairs} > 2.5 x {held}"
+                estimate as f64 <= 2.5 * held as f64,
+                "{solver}: {estimate} > 2.5 x {held}"
             );
         }
     }
