@@ -86,7 +86,7 @@
 //! about 8 flops per pair), and two sweeps over the fluid's pairs (the
 //! velocity update, about 12 flops per pair, written into a second
 //! velocity buffer; the density rate with the residual and its mean,
-//! about 12), both reading the stored gradient factors of [`Pairs`] (12
+//! about 12), both reading the stored gradient factors of [`Pairs`] (8
 //! bytes per pair: index and factor) and gathering the neighbours'
 //! positions and `k / rho` or velocities (local after the cell sort). Per
 //! step: the fluid's cell sort and one pass over the candidates that
@@ -200,7 +200,14 @@ pub struct Physics<const D: usize> {
 /// per pair and step instead of once per pair and sweep. Storing the
 /// gradient vectors too (24 more bytes per pair in 3D) was measured
 /// slower than recomputing `x_i - x_j` from the (cell-sorted, local)
-/// positions: the sweeps are bound by memory traffic.
+/// positions: the sweeps are bound by memory traffic. `W` and `F` are
+/// kept in single precision (rounded once from the double-precision
+/// kernel, 2^-24 relative; the sums stay in double): 12 bytes per pair
+/// instead of 20, 8 of them read by each solver sweep instead of 12. The
+/// tests' results barely moved (3D dam break front 1.284 at t = 0.2 and
+/// 2D front 6.8 % off, as before; 2D tank 66.5 density iterations per
+/// step against 66.6), and the 3D dam break ran 0-10 % faster at 1e4 to
+/// 1e5 fluid particles, about the machine's noise.
 ///
 /// Layout: the fluid is the first `n_fluid` particles, cell-sorted every
 /// step; the walls follow, cell-sorted once (they are static). Only the
@@ -227,7 +234,7 @@ pub struct Pairs {
     /// Their rows: fluid index and `W` of each pair.
     wall_start: Vec<u32>,
     wall_j: Vec<u32>,
-    wall_w: Vec<f64>,
+    wall_w: Vec<f32>,
     /// Transposition scratch: per (row chunk, wall) the counts.
     counts: Vec<u32>,
 }
@@ -240,8 +247,8 @@ struct RowChunk {
     start: Vec<u32>,
     /// Neighbour index, `W_ij` and `F_ij` of each pair.
     j: Vec<u32>,
-    w: Vec<f64>,
-    f: Vec<f64>,
+    w: Vec<f32>,
+    f: Vec<f32>,
     /// The candidate runs of the current cell.
     runs: Vec<(u32, u32)>,
     /// The current row's candidates inside the support (index, squared
@@ -253,7 +260,7 @@ struct RowChunk {
 impl RowChunk {
     /// Neighbour indices, `W` and `F` of row `o` of the chunk.
     #[inline]
-    fn row(&self, o: usize) -> (&[u32], &[f64], &[f64]) {
+    fn row(&self, o: usize) -> (&[u32], &[f32], &[f32]) {
         let (lo, hi) = (self.start[o] as usize, self.start[o + 1] as usize);
         (&self.j[lo..hi], &self.w[lo..hi], &self.f[lo..hi])
     }
@@ -282,7 +289,7 @@ impl Pairs {
     /// without a branch: a quarter pass, and a branch on each mispredicted
     /// often enough to cost 10 % of the build), one square root and one
     /// kernel evaluation per pair, written into the task's own chunk of
-    /// rows (20 bytes per pair), and a counting sort of the fluid-wall
+    /// rows (12 bytes per pair), and a counting sort of the fluid-wall
     /// pairs (O(pairs + walls)). No allocation once sized.
     pub fn build<const D: usize>(
         &mut self,
@@ -361,8 +368,8 @@ impl Pairs {
                     cols.extend_from_slice(&kept_j[..k]);
                     for &r in &kept_r[..k] {
                         let (w, f) = kernel.w_and_grad(r.sqrt());
-                        ws.push(w);
-                        fs.push(f);
+                        ws.push(w as f32);
+                        fs.push(f as f32);
                     }
                     start.push(cols.len() as u32);
                 }
@@ -373,7 +380,7 @@ impl Pairs {
 
     /// Neighbour indices, `W` and `F` of fluid particle `i`'s row.
     #[inline]
-    fn row(&self, i: usize) -> (&[u32], &[f64], &[f64]) {
+    fn row(&self, i: usize) -> (&[u32], &[f32], &[f32]) {
         self.chunks[i / ROW_CHUNK].row(i % ROW_CHUNK)
     }
 
@@ -391,7 +398,7 @@ impl Pairs {
         fn for_rows(
             (chunks, nf, chunk): (&[RowChunk], usize, usize),
             c: usize,
-            mut f: impl FnMut(usize, f64, usize),
+            mut f: impl FnMut(usize, f32, usize),
         ) {
             for i in (c * chunk).min(nf)..((c + 1) * chunk).min(nf) {
                 let (cols, ws, _) = chunks[i / ROW_CHUNK].row(i % ROW_CHUNK);
@@ -468,7 +475,7 @@ impl Pairs {
 /// The walls' rows of [`Pairs::transpose_walls`], shared by its threads,
 /// which write disjoint entries.
 #[derive(Clone, Copy)]
-struct WallRowsOut(*mut u32, *mut f64);
+struct WallRowsOut(*mut u32, *mut f32);
 // SAFETY: used only to write disjoint entries from different threads.
 unsafe impl Send for WallRowsOut {}
 unsafe impl Sync for WallRowsOut {}
@@ -477,7 +484,7 @@ impl WallRowsOut {
     /// # Safety
     /// `k` is in bounds and no other thread writes entry `k`.
     #[inline]
-    unsafe fn write(self, k: usize, j: u32, w: f64) {
+    unsafe fn write(self, k: usize, j: u32, w: f32) {
         unsafe {
             *self.0.add(k) = j;
             *self.1.add(k) = w;
@@ -549,7 +556,7 @@ impl<const D: usize> Geometry<'_, D> {
         if p.periodic {
             for ((&j, &w), &g) in rows {
                 let j = j as usize;
-                f(j, self.cells.delta(&xi, &self.point(j)), w, g);
+                f(j, self.cells.delta(&xi, &self.point(j)), w as f64, g as f64);
             }
         } else {
             // No minimum image: plain differences.
@@ -558,8 +565,8 @@ impl<const D: usize> Geometry<'_, D> {
                 f(
                     j,
                     std::array::from_fn(|a| xi[a] - at(&self.pos[a], j)),
-                    w,
-                    g,
+                    w as f64,
+                    g as f64,
                 );
             }
         }
@@ -568,7 +575,7 @@ impl<const D: usize> Geometry<'_, D> {
     /// Calls `f(b, row)` in parallel for every active wall `b`, `row` its
     /// fluid neighbours' indices and kernel values.
     #[inline]
-    fn for_active_walls(&self, f: impl Fn(usize, &[u32], &[f64]) + Sync + Send) {
+    fn for_active_walls(&self, f: impl Fn(usize, &[u32], &[f32]) + Sync + Send) {
         let p = self.pairs;
         p.active.par_iter().enumerate().for_each(|(k, &b)| {
             let (lo, hi) = (p.wall_start[k] as usize, p.wall_start[k + 1] as usize);
@@ -754,6 +761,7 @@ fn wall_kappa<const D: usize>(
         let xb = g.point(b);
         let (mut sw, mut sk) = (0.0, 0.0);
         for (&j, &w) in row.iter().zip(ws) {
+            let w = w as f64;
             let j = j as usize;
             let gd: f64 = if hydrostatic {
                 let dx = g.cells.delta(&xb, &g.point(j));
@@ -1108,6 +1116,7 @@ pub fn wall_velocity<const D: usize>(g: &Geometry<D>, vel: &[Vec<f64>; D], vw: &
         let mut sw = 0.0;
         let mut sv = [0.0; D];
         for (&j, &w) in row.iter().zip(ws) {
+            let w = w as f64;
             sw += w;
             for a in 0..D {
                 sv[a] += w * vel[a][j as usize];
@@ -1444,7 +1453,7 @@ mod tests {
                 .sqrt()
         };
         let mut total = 0;
-        let mut wall_rows: Vec<Vec<(u32, f64)>> = vec![Vec::new(); nw];
+        let mut wall_rows: Vec<Vec<(u32, f32)>> = vec![Vec::new(); nw];
         for i in 0..nf {
             let want: Vec<(usize, f64)> = (0..nf + nw)
                 .filter(|&j| j != i)
@@ -1452,7 +1461,7 @@ mod tests {
                 .filter(|&(_, r)| r < radius)
                 .collect();
             let (cols, ws, fs) = pairs.row(i);
-            let mut got: Vec<(usize, f64, f64)> = cols
+            let mut got: Vec<(usize, f32, f32)> = cols
                 .iter()
                 .zip(ws)
                 .zip(fs)
@@ -1465,13 +1474,16 @@ mod tests {
                 "row {i}"
             );
             for (&(j, w, f), &(_, r)) in got.iter().zip(&want) {
+                // Stored in single precision: rounded to the nearest
+                // float, within half its spacing (2^-24 relative).
                 let (w0, f0) = kernel.w_and_grad(r);
+                let half_ulp = 0.5 * f32::EPSILON as f64;
                 assert!(
-                    (w - w0).abs() <= 1e-12 * w0.abs().max(1.0),
+                    (w as f64 - w0).abs() <= half_ulp * w0.abs(),
                     "W of ({i}, {j})"
                 );
                 assert!(
-                    (f - f0).abs() <= 1e-10 * f0.abs().max(1.0),
+                    (f as f64 - f0).abs() <= half_ulp * f0.abs(),
                     "F of ({i}, {j})"
                 );
                 if j >= nf {

@@ -162,8 +162,8 @@ impl<const D: usize> LiquidConfig<D> {
     /// The memory of the neighbour storage for `n_fluid` fluid particles,
     /// each with the neighbours of a particle inside a full lattice
     /// support (an upper bound, for the memory guard): `dfsph`'s rows
-    /// (index, W and F: 20 bytes a pair) and the walls' transposed rows
-    /// (index and W), at most one per pair; `wcsph`'s neighbour list, an
+    /// (index, W and F: 12 bytes a pair) and the walls' transposed rows
+    /// (index and W: 8 bytes), at most one per pair; `wcsph`'s neighbour list, an
     /// index per neighbour within the 5 % skin (1.16x the pairs) for the
     /// fluid's rows, and the walls' rows (their fluid neighbours), at most
     /// as many.
@@ -171,7 +171,7 @@ impl<const D: usize> LiquidConfig<D> {
         let kernel = FixedKernel::new(self.kernel, D, self.h_ratio * self.dx);
         let full = dfsph::lattice_neighbours::<D>(&kernel, self.dx) as u64 - 1;
         if matches!(self.pressure, Pressure::Dfsph(_)) {
-            n_fluid as u64 * full * (20 + 12)
+            n_fluid as u64 * full * (12 + 8)
         } else {
             n_fluid as u64 * full * 4 * 116 / 100 * 2
         }
@@ -2201,7 +2201,7 @@ mod tests {
 
     /// The memory estimate counts the neighbour storage: after a few steps
     /// of a dam break (3D `dfsph`, 2D `wcsph`) the pairs held (dfsph's rows
-    /// at 20 bytes a pair and the walls' at 12, wcsph's list at 4 bytes an
+    /// at 12 bytes a pair and the walls' at 8, wcsph's list at 4 bytes an
     /// entry) are within the estimate's pair part, which is at most 2.5x
     /// them. Before, the estimate left them out: at 1e5 fluid particles
     /// the dfsph pairs were about twice the rest of the state.
@@ -2218,7 +2218,7 @@ mod tests {
                 run_to(&mut s, vec![0.0, 0.1]);
                 let (pairs, p) = (c.pair_bytes(s.n_fluid), &s.pairs);
                 let whole = e.state_bytes >= pairs + 16 * 3 * e.particles as u64;
-                (pairs, 20 * p.len() + 12 * p.wall_pairs(), whole)
+                (pairs, 12 * p.len() + 8 * p.wall_pairs(), whole)
             } else {
                 let c = LiquidConfig::<2>::from_scene(&sc).unwrap();
                 let e = c.estimate();
