@@ -1720,6 +1720,31 @@ mod tests {
     /// velocity the density solve gives a compressed surface particle):
     /// 7.5e-4 to 1.3e-2 over t = 5-10 at H/dx = 20, the same 6-8 % short
     /// at H/dx = 40.
+    ///
+    /// With the pressure limit (H/dx = 20): the top two rows, whose
+    /// lattice kernel sums are 74.8 % and 98.1 % of a full one, merge by
+    /// t = 2 into one row of twice the density at 19.0 spacings (from
+    /// 19.5 and 18.5) over rows lifted by 0.2-0.5 spacings, and the
+    /// column rests below 1e-3 from t = 19 (6-8e-4 to t = 40; from t =
+    /// 17.5 at alpha = 0.05, not by t = 30 at 0.1 or at the tolerance
+    /// 1e-6). Two ways of holding those rows up were tried. (1) Their
+    /// target density lowered to the half lattice's kernel sum at the
+    /// depth read from `|sum_j m grad W_ij| / m`. (2) The continuity
+    /// density, the density solve's predicted one, for particles where
+    /// that sum exceeds a tenth of the top row's. Both keep the rows on
+    /// the lattice. The speed at t = 2 falls to 3.4e-3 and 3.1e-3, the
+    /// density iterations from 66.5 to 23 a step, and the pressure error
+    /// to 0.87 % and 0.69 %. What still moves is the side walls' top
+    /// corners (1; leaving out the walls above the surface as well made
+    /// it worse, 2e-2 by t = 1.5) or columns of the interior sliding
+    /// past each other (2: the lattice mode of the wcsph tank; with the
+    /// cubic spline at 1.2 it stayed at 3-12e-3). Both also move the 2D
+    /// dam break's front to 8.4 % and 8.6 % off Martin & Moyce, past its
+    /// 8 % bound: the front leads the experiment at every point (by
+    /// 4.0-11.8 %), and the compacted surface layers slow it. Neither is
+    /// in the code. In 3D at h/dx = 1.3 and at 1.45 (a stable lattice)
+    /// the tank moves at 1.6-7e-2 over t = 0.25-2; with (1) at 6-10e-3
+    /// to t = 0.5, then 2-6e-2.
     #[test]
     #[ignore = "dfsph: 1.2e-2 sqrt(gH) at t = 2 (surface layers fall, the square lattice rearranges); target 1e-3 not met"]
     fn dfsph_hydrostatic_tank_particles_stay_at_rest() {
