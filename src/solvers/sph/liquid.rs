@@ -1892,12 +1892,27 @@ mod tests {
         );
     }
 
-    const DFSPH: &str = "[method]\npressure = \"dfsph\"";
+    /// `dfsph` at its defaults, or with the tank tests' solve settings at
+    /// the density tolerance `$tol`.
+    macro_rules! dfsph_method {
+        () => {
+            "[method]\npressure = \"dfsph\""
+        };
+        ($tol:literal) => {
+            concat!(
+                dfsph_method!(),
+                "\ndensity_tolerance = ",
+                $tol,
+                "\ndivergence_tolerance = 0.01\nmax_iterations = 1000"
+            )
+        };
+    }
+    const DFSPH: &str = dfsph_method!();
     /// `dfsph` with the solve tolerances of the tank tests.
-    const DFSPH_TANK: &str = "[method]\npressure = \"dfsph\"\ndensity_tolerance = 1e-4\ndivergence_tolerance = 0.01\nmax_iterations = 1000";
+    const DFSPH_TANK: &str = dfsph_method!("1e-4");
     /// The tank's method at a tenth of [`DFSPH_TANK`]'s density tolerance
     /// (0.001 %): the tolerance the pressure test needs (`dfsph_hydrostatic_tank`).
-    const DFSPH_TANK_TIGHT: &str = "[method]\npressure = \"dfsph\"\ndensity_tolerance = 1e-5\ndivergence_tolerance = 0.01\nmax_iterations = 1000";
+    const DFSPH_TANK_TIGHT: &str = dfsph_method!("1e-5");
 
     /// Runs `s` to `end` in frames of `every`, returning the frames' mean
     /// density-solve and divergence-solve iterations and the largest final
@@ -1938,7 +1953,7 @@ mod tests {
         );
         // Measured: worst frame 0.0096 (t = 0.5; frames of t = 0.5-2: 0.96,
         // 0.90, 0.91, 0.87, 0.76, 0.67, 0.70 %), 0.0070 at t = 2 with
-        // single particles at 0.0158, 66.6 density iterations in the
+        // single particles at 0.0158, 66.5 density iterations in the
         // frames' last steps (41.5 over frames of 0.1) under the pressure
         // limit of the time step (0.89-0.63 % and 19.4 under the force
         // limit, 0.0216 s against 0.018 now); layer mean
