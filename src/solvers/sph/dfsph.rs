@@ -206,8 +206,9 @@ pub struct Physics<const D: usize> {
 /// instead of 20, 8 of them read by each solver sweep instead of 12. The
 /// tests' results barely moved (3D dam break front 1.284 at t = 0.2 and
 /// 2D front 6.8 % off, as before; 2D tank 66.5 density iterations per
-/// step against 66.6), and the 3D dam break ran 0-10 % faster at 1e4 to
-/// 1e5 fluid particles, about the machine's noise.
+/// step against 66.6). On the 3D dam break the medians of five
+/// alternating runs were 7 %, 3.5 % and 0.2 % faster at 1e4, 5e4 and 1e5
+/// fluid particles, within the machine's noise (runs spread by 10-40 %).
 ///
 /// Layout: the fluid is the first `n_fluid` particles, cell-sorted every
 /// step; the walls follow, cell-sorted once (they are static). Only the
