@@ -57,6 +57,12 @@
 //! below `divergence_tolerance`, a rate in 1/s (at least one iteration;
 //! the default 0.1/s is 0.1 % of density per step at dt = 0.01, the
 //! per-step tolerance of Bender & Koschier); both stop at their caps.
+//! Counting only the positive density errors, as SPlisHSPlasH does,
+//! stops the density solve much sooner. On the 3D dam break at 5e4 and
+//! 1e5 particles it took 3.0 and 2.5 iterations a step instead of 14.0
+//! and 13.2, but 3.8 and 7.2 divergence iterations instead of 1.0. The
+//! 3D tank was then 3.7 % off its hydrostatic pressure at t = 0.25
+//! (bound 1.5 %), so the residual counts `|e|` on the active set.
 //!
 //! Walls: the dummy particles of Adami et al. (2012) are static
 //! contributors. They add `m W_ib` to the density and `m grad W_ib . v_i`
