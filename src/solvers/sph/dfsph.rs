@@ -468,9 +468,14 @@ impl Pairs {
         self.total == 0
     }
 
-    /// Number of fluid-wall pairs (the entries of the walls' rows).
-    pub fn wall_pairs(&self) -> usize {
-        self.wall_j.len()
+    /// Bytes of one entry of the fluid's rows (index, `W`, `F`).
+    pub const ROW_BYTES: u64 = (size_of::<u32>() + 2 * size_of::<f32>()) as u64;
+    /// Bytes of one entry of the walls' rows (fluid index, `W`).
+    pub const WALL_ROW_BYTES: u64 = (size_of::<u32>() + size_of::<f32>()) as u64;
+
+    /// Bytes held by the rows of the pairs and of the active walls.
+    pub fn held_bytes(&self) -> u64 {
+        Self::ROW_BYTES * self.total as u64 + Self::WALL_ROW_BYTES * self.wall_j.len() as u64
     }
 
     /// Number of active walls (with fluid neighbours).

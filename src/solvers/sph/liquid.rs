@@ -162,18 +162,18 @@ impl<const D: usize> LiquidConfig<D> {
     /// The memory of the neighbour storage for `n_fluid` fluid particles,
     /// each with the neighbours of a particle inside a full lattice
     /// support (an upper bound, for the memory guard): `dfsph`'s rows
-    /// (index, W and F: 12 bytes a pair) and the walls' transposed rows
-    /// (index and W: 8 bytes), at most one per pair; `wcsph`'s neighbour list, an
-    /// index per neighbour within the 5 % skin (1.16x the pairs) for the
-    /// fluid's rows, and the walls' rows (their fluid neighbours), at most
-    /// as many.
+    /// ([`Pairs::ROW_BYTES`] a pair) and the walls' transposed rows
+    /// ([`Pairs::WALL_ROW_BYTES`]), at most one per pair; `wcsph`'s
+    /// neighbour list, an index per neighbour within the 5 % skin (1.16x
+    /// the pairs) for the fluid's rows, and the walls' rows (their fluid
+    /// neighbours), at most as many.
     fn pair_bytes(&self, n_fluid: usize) -> u64 {
         let kernel = FixedKernel::new(self.kernel, D, self.h_ratio * self.dx);
         let full = dfsph::lattice_neighbours::<D>(&kernel, self.dx) as u64 - 1;
         if matches!(self.pressure, Pressure::Dfsph(_)) {
-            n_fluid as u64 * full * (12 + 8)
+            n_fluid as u64 * full * (Pairs::ROW_BYTES + Pairs::WALL_ROW_BYTES)
         } else {
-            n_fluid as u64 * full * 4 * 116 / 100 * 2
+            n_fluid as u64 * full * size_of::<u32>() as u64 * 116 / 100 * 2
         }
     }
 
@@ -1922,8 +1922,15 @@ mod tests {
             .map(|k| k as f64 * every)
             .collect();
         let frames = run_to(s, times);
-        let get = |k: &'static str| frames[1..].iter().map(move |f| f.1.get(k).unwrap());
-        let n = (frames.len() - 1) as f64;
+        let ds: Vec<Diagnostics> = frames.into_iter().skip(1).map(|f| f.1).collect();
+        solve_stats(&ds)
+    }
+
+    /// The mean density-solve and divergence-solve iterations of the
+    /// frames' last steps `ds` and their largest final density-solve error.
+    fn solve_stats(ds: &[Diagnostics]) -> (f64, f64, f64) {
+        let get = |k: &'static str| ds.iter().map(move |d| d.get(k).unwrap());
+        let n = ds.len() as f64;
         (
             get("iterations").sum::<f64>() / n,
             get("divergence_iterations").sum::<f64>() / n,
@@ -1937,13 +1944,7 @@ mod tests {
         // The worst layer-mean error of the frames from t = 0.5 on, and the
         // frames' last steps.
         let (err, s, frames) = tank_pressure_error(DFSPH_TANK_TIGHT, 2.0);
-        let mean =
-            |k: &str| frames.iter().map(|d| d.get(k).unwrap()).sum::<f64>() / frames.len() as f64;
-        let (it, div) = (mean("iterations"), mean("divergence_iterations"));
-        let worst = frames
-            .iter()
-            .map(|d| d.get("density_solve_error").unwrap())
-            .fold(0.0, f64::max);
+        let (it, div, worst) = solve_stats(&frames);
         let (err_end, single) = hydrostatic_error(&s);
         let v = s.max_speed() / (9.81f64).sqrt();
         eprintln!(
@@ -2239,41 +2240,42 @@ mod tests {
         assert!(matches!(c.pressure, Pressure::Dfsph(_)), "{:?}", c.pressure);
     }
 
+    /// The estimate's pair part, the pairs held (dfsph's rows and the
+    /// walls', or wcsph's neighbour list; the other method's storage is
+    /// empty) after running `sc` to t = 0.1, and whether the estimate
+    /// holds the pair part beside positions and velocities.
+    fn pair_estimate<const D: usize>(sc: &Scene) -> (u64, u64, bool) {
+        let c = LiquidConfig::<D>::from_scene(sc).unwrap();
+        let e = c.estimate();
+        let mut s = Liquid::<D>::new(c.clone());
+        run_to(&mut s, vec![0.0, 0.1]);
+        let pairs = c.pair_bytes(s.n_fluid);
+        let whole = e.state_bytes >= pairs + 16 * D as u64 * e.particles as u64;
+        let list = size_of_val(s.nl.indices()) as u64;
+        (pairs, s.pairs.held_bytes() + list, whole)
+    }
+
     /// The memory estimate counts the neighbour storage: after a few steps
     /// of a dam break (3D `dfsph`, 2D `wcsph`) the pairs held (dfsph's rows
-    /// at 12 bytes a pair and the walls' at 8, wcsph's list at 4 bytes an
-    /// entry) are within the estimate's pair part, which is at most 2.5x
-    /// them. Before, the estimate left them out: at 1e5 fluid particles
-    /// the dfsph pairs were about twice the rest of the state.
+    /// and the walls', wcsph's list) are within the estimate's pair part,
+    /// which is at most 2.5x them. Before, the estimate left them out: at
+    /// 1e5 fluid particles the dfsph pairs were about twice the rest of
+    /// the state.
     #[test]
     fn estimate_counts_the_pairs() {
         for (solver, extra) in [("sph3d", DFSPH), ("sph2d", "")] {
             let sc = scene(solver, "dam_break", 0.125, 0.1, extra);
-            // The estimate's pair part, the pairs held, and whether the
-            // estimate holds the pair part beside positions and velocities.
             let (estimate, held, whole) = if solver == "sph3d" {
-                let c = LiquidConfig::<3>::from_scene(&sc).unwrap();
-                let e = c.estimate();
-                let mut s = Liquid::<3>::new(c.clone());
-                run_to(&mut s, vec![0.0, 0.1]);
-                let (pairs, p) = (c.pair_bytes(s.n_fluid), &s.pairs);
-                let whole = e.state_bytes >= pairs + 16 * 3 * e.particles as u64;
-                (pairs, 12 * p.len() + 8 * p.wall_pairs(), whole)
+                pair_estimate::<3>(&sc)
             } else {
-                let c = LiquidConfig::<2>::from_scene(&sc).unwrap();
-                let e = c.estimate();
-                let mut s = Liquid::<2>::new(c.clone());
-                run_to(&mut s, vec![0.0, 0.1]);
-                let pairs = c.pair_bytes(s.n_fluid);
-                let whole = e.state_bytes >= pairs + 16 * 2 * e.particles as u64;
-                (pairs, 4 * s.nl.indices().len(), whole)
+                pair_estimate::<2>(&sc)
             };
             assert!(whole, "{solver}: the estimate leaves out the pairs");
             eprintln!(
                 "{solver}: pairs held {held} bytes, estimated {estimate} ({:.2}x)",
                 estimate as f64 / held as f64
             );
-            assert!(estimate >= held as u64, "{solver}: {estimate} < {held}");
+            assert!(estimate >= held, "{solver}: {estimate} < {held}");
             assert!(
                 estimate as f64 <= 2.5 * held as f64,
                 "{solver}: {estimate} > 2.5 x {held}"
