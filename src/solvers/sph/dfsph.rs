@@ -27,7 +27,7 @@
 //! both solves warm-start from the previous step's `k` and `kv` unscaled,
 //! and the pressure of both is `p = rho (k + kv)`, reported filtered
 //! ([`reported_pressure`]) and times the lattice's gradient moment
-//! ([`lattice_gradient_moment`]). The iterations
+//! ([`super::lattice::lattice_gradient_moment`]). The iterations
 //! (`Settings::iteration`) are by default Chebyshev-accelerated Jacobi
 //! ([`Iteration::Chebyshev`]): each update is a weighted sum of the Jacobi
 //! increment above and the previous update, the weights those of the
@@ -104,6 +104,8 @@ use rayon::prelude::*;
 
 use crate::core::neighbours::{run_distances, CellList};
 use crate::core::sph_kernels::FixedKernel;
+
+use super::lattice::{digits, for_lattice_neighbours};
 
 /// Safety factor of [`spectral_bounds`] over the lattice's spectral
 /// radius [`lattice_spectral_radius`]: the disorder of a flowing fluid,
@@ -1291,73 +1293,6 @@ fn solve_small(m: &mut [[f64; 4]; 4], r: &mut [f64; 4], n: usize) -> Option<f64>
     Some(r[0])
 }
 
-/// The `D` digits of `m` in base `base`, lowest first: the index of the
-/// `m`-th point of a grid of `base^D` points.
-fn digits<const D: usize>(mut m: usize, base: usize) -> [usize; D] {
-    std::array::from_fn(|_| {
-        let k = m % base;
-        m /= base;
-        k
-    })
-}
-
-/// Calls `f` with the offset of every node of the lattice of spacing `dx`
-/// strictly inside the support of `kernel` around the origin, the origin
-/// excluded.
-fn for_lattice_neighbours<const D: usize>(
-    kernel: &FixedKernel,
-    dx: f64,
-    mut f: impl FnMut([f64; D]),
-) {
-    let n = (kernel.radius() / dx).ceil() as usize;
-    let span = 2 * n + 1;
-    let r2max = kernel.radius() * kernel.radius();
-    for m in 0..span.pow(D as u32) {
-        let x = digits::<D>(m, span).map(|k| (k as f64 - n as f64) * dx);
-        let r2: f64 = x.iter().map(|v| v * v).sum();
-        if r2 > 0.0 && r2 < r2max {
-            f(x);
-        }
-    }
-}
-
-/// `W(0) + sum W(|x|)` over the lattice nodes of spacing `dx` around the
-/// origin: the summation density of a full lattice, over `m`.
-pub fn lattice_kernel_sum<const D: usize>(kernel: &FixedKernel, dx: f64) -> f64 {
-    let mut s = kernel.w0();
-    for_lattice_neighbours::<D>(kernel, dx, |x| {
-        s += kernel.w(x.iter().map(|v| v * v).sum::<f64>().sqrt());
-    });
-    s
-}
-
-/// First moment of the symmetric pressure gradient on the full lattice of
-/// spacing `dx` at rest density (particle volume `V = 1 /`
-/// [`lattice_kernel_sum`]): a pressure rising linearly along an axis,
-/// `p = x_a`, has the SPH gradient `sum_j V (p_i + p_j) grad W_ij = c e_a`
-/// with `c = -V sum_j x_ja^2 W'(r_j) / r_j`, which the continuum makes 1.
-/// The pressure whose exact gradient the particles feel is `c` times the
-/// solves' `rho k`: 0.9923 for Wendland C2 at h/dx = 1.5 in 2D (the sum of
-/// `grad W` is 0.26 % short, the particle volume 0.51 %), 0.9980 at 2.0.
-/// Cost: one pass over the support's lattice nodes, once per scene.
-pub fn lattice_gradient_moment<const D: usize>(kernel: &FixedKernel, dx: f64) -> f64 {
-    let mut s = 0.0;
-    for_lattice_neighbours::<D>(kernel, dx, |x| {
-        let r = x.iter().map(|v| v * v).sum::<f64>().sqrt();
-        let (_, f) = kernel.w_and_grad(r);
-        s -= f * x[0] * x[0];
-    });
-    s / lattice_kernel_sum::<D>(kernel, dx)
-}
-
-/// Number of lattice nodes (the centre included) strictly inside the
-/// kernel support.
-pub fn lattice_neighbours<const D: usize>(kernel: &FixedKernel, dx: f64) -> usize {
-    let mut n = 1;
-    for_lattice_neighbours::<D>(kernel, dx, |_| n += 1);
-    n
-}
-
 /// Spectral radius of the pressure operator over its Jacobi diagonal on
 /// the full lattice of spacing `dx` (equal masses and densities): a plane
 /// wave `k_j = exp(i q . x_j)` is an eigenvector with eigenvalue
@@ -1632,64 +1567,5 @@ mod tests {
         let hi3 = spectral_bounds::<3>(&wendland(3, 1.3), 1.0).1;
         assert!((hi2 - 5.0).abs() < 0.05, "2D bound {hi2}");
         assert!((hi3 - 6.3).abs() < 0.05, "3D bound {hi3}");
-    }
-
-    /// The SPH gradient `sum_j V (p_0 + p_j) grad W_0j` of `p = 3 + x_a` at
-    /// the centre of a block of lattice nodes, by brute force over every
-    /// node of the block (`V` the inverse of the brute-force kernel sum),
-    /// against [`lattice_gradient_moment`] along each axis.
-    fn brute_force_gradient_moment<const D: usize>(
-        kernel: &FixedKernel,
-        dx: f64,
-        axis: usize,
-    ) -> [f64; D] {
-        let m = (kernel.radius() / dx).ceil() as i64 + 2;
-        let span = (2 * m + 1) as usize;
-        let nodes: Vec<[f64; D]> = (0..span.pow(D as u32))
-            .map(|c| digits::<D>(c, span).map(|k| (k as i64 - m) as f64 * dx))
-            .collect();
-        let r = |x: &[f64; D]| x.iter().map(|v| v * v).sum::<f64>().sqrt();
-        let volume = 1.0 / nodes.iter().map(|x| kernel.w(r(x))).sum::<f64>();
-        let p = |x: &[f64; D]| 3.0 + x[axis];
-        let mut grad = [0.0; D];
-        for x in nodes.iter().filter(|x| r(x) > 0.0) {
-            // grad_0 W_0j = f (x_0 - x_j) = -f x_j.
-            let (_, f) = kernel.w_and_grad(r(x));
-            for a in 0..D {
-                grad[a] += volume * (p(&[0.0; D]) + p(x)) * (-f * x[a]);
-            }
-        }
-        grad
-    }
-
-    #[test]
-    fn lattice_gradient_moment_matches_brute_force() {
-        for kind in [KernelKind::WendlandC2, KernelKind::CubicSpline] {
-            for ratio in [1.2, 1.3, 1.5, 2.0] {
-                let k2 = FixedKernel::new(kind, 2, ratio * 0.05);
-                let c2 = lattice_gradient_moment::<2>(&k2, 0.05);
-                for axis in 0..2 {
-                    let g = brute_force_gradient_moment::<2>(&k2, 0.05, axis);
-                    for (a, v) in g.iter().enumerate() {
-                        let want = if a == axis { c2 } else { 0.0 };
-                        assert!(
-                            (v - want).abs() < 1e-12,
-                            "{kind:?} {ratio} 2D axis {axis}: {g:?} against {c2}"
-                        );
-                    }
-                }
-                let k3 = FixedKernel::new(kind, 3, ratio * 0.1);
-                let c3 = lattice_gradient_moment::<3>(&k3, 0.1);
-                let g = brute_force_gradient_moment::<3>(&k3, 0.1, 2);
-                assert!(
-                    (g[2] - c3).abs() < 1e-12 && g[0].abs() < 1e-12,
-                    "{kind:?} {ratio} 3D: {g:?} against {c3}"
-                );
-                eprintln!("{kind:?} h/dx = {ratio}: gradient moment 2D {c2:.4}, 3D {c3:.4}");
-            }
-        }
-        let c =
-            lattice_gradient_moment::<2>(&FixedKernel::new(KernelKind::WendlandC2, 2, 1.5), 1.0);
-        assert!((c - 0.9923).abs() < 1e-4, "Wendland C2, h/dx = 1.5: {c}");
     }
 }

@@ -29,6 +29,7 @@ use rayon::prelude::*;
 
 use super::adami2012_walls::{extrapolate, WallInputs};
 use super::dfsph::{self, Buffers, Geometry, Pairs, Settings, SolveReport};
+use super::lattice;
 use super::presets::{Layout, Preset, PRESETS};
 use super::wcsph::{hydrostatic_density, rates, shifting, Physics, State};
 use super::{check_time_section, percentile_abs};
@@ -101,12 +102,38 @@ pub const TANK_DIVERGENCE_TOLERANCE: f64 = 0.01;
 /// growing circulation (2e-2 sqrt(g H) by t = 1.5) that 1.5 does not. 3D
 /// keeps 1.3 for the cost of its neighbour sums (81 lattice neighbours
 /// instead of 93, and a search volume 1.5x smaller); its validation is
-/// the 2D one.
+/// the 2D one. Neither lattice is stable at rest under pressure: the tank
+/// preset has its own ([`tank_h_ratio`]).
 pub fn default_h_ratio(dim: usize) -> f64 {
     if dim <= 2 {
         1.5
     } else {
         1.3
+    }
+}
+
+/// Default `method.h_ratio` of `hydrostatic_tank` under `wcsph`, where
+/// the kernel has one: a ratio at which the initial square (cubic) lattice
+/// is stable at rest under pressure ([`lattice::lattice_shear_stiffness`]
+/// not negative), near the middle of its window. Wendland C2: 1.39 in 2D
+/// (window 1.38-1.39 on the analysis' grid, 1.37-1.40 on a coarser one),
+/// 1.42 in 3D (1.39-1.46); the cubic spline: 1.2 in 2D (none in 3D). At
+/// the general defaults ([`default_h_ratio`]) a shear of columns grows
+/// from the lattice (2D at 1.5: from t = 2 at H/dx = 20 and from t = 1 at
+/// H/dx = 40, saturating near 5e-3 sqrt(g H)); at 1.39 the 2D tank stays
+/// below 3e-4 sqrt(g H) to t = 10 at H/dx = 20 and to t = 5 at H/dx = 40,
+/// decaying to 2e-5. A flow disorders the lattice and keeps the general
+/// default, which is more accurate there: Taylor-Green at t = 2 is 0.6 %
+/// off at 1.5 and 8 % at 1.4, Poiseuille 0.66 % and 1.0 %. `dfsph` keeps
+/// it too: its tank moves for other reasons (its surface layers, the
+/// ignored `dfsph_hydrostatic_tank_particles_stay_at_rest`), and at 1.4
+/// its pressure was 1.15 % off instead of 0.96 %.
+pub fn tank_h_ratio(kernel: KernelKind, dim: usize) -> Option<f64> {
+    match (kernel, dim) {
+        (KernelKind::WendlandC2, 2) => Some(1.39),
+        (KernelKind::WendlandC2, 3) => Some(1.42),
+        (KernelKind::CubicSpline, 2) => Some(1.2),
+        _ => None,
     }
 }
 
@@ -169,7 +196,7 @@ impl<const D: usize> LiquidConfig<D> {
     /// neighbours), at most as many.
     fn pair_bytes(&self, n_fluid: usize) -> u64 {
         let kernel = FixedKernel::new(self.kernel, D, self.h_ratio * self.dx);
-        let full = dfsph::lattice_neighbours::<D>(&kernel, self.dx) as u64 - 1;
+        let full = lattice::lattice_neighbours::<D>(&kernel, self.dx) as u64 - 1;
         if matches!(self.pressure, Pressure::Dfsph(_)) {
             n_fluid as u64 * full * (Pairs::ROW_BYTES + Pairs::WALL_ROW_BYTES)
         } else {
@@ -248,7 +275,12 @@ impl<const D: usize> LiquidConfig<D> {
         }
         let kname = m.choice("kernel", "wendland_c2", KernelKind::NAMES);
         let kernel = KernelKind::from_name(&kname).unwrap_or(KernelKind::WendlandC2);
-        let h_ratio = m.f64("h_ratio", default_h_ratio(D), Bound::Within(1.0, 2.5));
+        let tank = matches!(preset, Some(Preset::HydrostaticTank { .. }));
+        let h_default = (tank && !dfsph)
+            .then(|| tank_h_ratio(kernel, D))
+            .flatten()
+            .unwrap_or(default_h_ratio(D));
+        let h_ratio = m.f64("h_ratio", h_default, Bound::Within(1.0, 2.5));
         let v_max = preset.as_ref().map_or(1.0, |p| p.v_max(g));
         let c0 = m.f64("c0", 10.0 * v_max, Bound::Positive);
         if !dfsph && c0 < 10.0 * v_max * (1.0 - 1e-9) {
@@ -303,7 +335,7 @@ impl<const D: usize> LiquidConfig<D> {
                 density_tolerance: m.f64("density_tolerance", 5e-4, Bound::Within(1e-7, 0.1)),
                 divergence_tolerance: m.f64(
                     "divergence_tolerance",
-                    if matches!(preset, Some(Preset::HydrostaticTank { .. })) {
+                    if tank {
                         TANK_DIVERGENCE_TOLERANCE
                     } else {
                         DIVERGENCE_TOLERANCE
@@ -449,9 +481,10 @@ pub struct Liquid<const D: usize> {
     t: f64,
     mass: f64,
     /// `dfsph`: the lattice's gradient moment
-    /// ([`dfsph::lattice_gradient_moment`]), which turns the solves'
+    /// ([`lattice::lattice_gradient_moment`]), which turns the solves'
     /// pressure into the one whose gradient the particles feel.
     pressure_scale: f64,
+    wcsph_gradient_scale: f64,
     pos: [Vec<f64>; D],
     vel: [Vec<f64>; D],
     rho: Vec<f64>,
@@ -586,12 +619,14 @@ impl<const D: usize> Liquid<D> {
         // dfsph: the particle volume is that of the summation density of a
         // full lattice, so that the initial lattice is at rest density.
         let mass = if dfsph {
-            config.rho0 / dfsph::lattice_kernel_sum::<D>(&kernel, config.dx)
+            config.rho0 / lattice::lattice_kernel_sum::<D>(&kernel, config.dx)
         } else {
             config.rho0 * config.dx.powi(D as i32)
         };
+        let wcsph_gradient_scale = 1.0
+            / (lattice::lattice_gradient_sum::<D>(&kernel, config.dx) * config.dx.powi(D as i32));
         let pressure_scale = if dfsph {
-            dfsph::lattice_gradient_moment::<D>(&kernel, config.dx)
+            lattice::lattice_gradient_moment::<D>(&kernel, config.dx)
         } else {
             1.0
         };
@@ -613,6 +648,7 @@ impl<const D: usize> Liquid<D> {
             t: 0.0,
             mass,
             pressure_scale,
+            wcsph_gradient_scale,
             pos,
             vel,
             p: zeros(),
@@ -636,8 +672,8 @@ impl<const D: usize> Liquid<D> {
             nl: NeighbourList::default(),
             a_max: 0.0,
             k_p99: 0.0,
-            min_neighbours: (0.6 * dfsph::lattice_neighbours::<D>(&kernel, config.dx) as f64).ceil()
-                as usize,
+            min_neighbours: (0.6 * lattice::lattice_neighbours::<D>(&kernel, config.dx) as f64)
+                .ceil() as usize,
             last_dt: 0.0,
             n_fluid: layout.fluid.len(),
             df,
@@ -995,6 +1031,7 @@ impl<const D: usize> Liquid<D> {
             g: self.config.gravity(self.t),
             hydrostatic: self.config.preset.rest_surface().is_some(),
             free_surface: self.config.preset.has_gravity(),
+            pressure_gradient_scale: self.wcsph_gradient_scale,
         }
     }
 
@@ -1518,11 +1555,13 @@ mod tests {
             "hydrostatic tank 2D wcsph H/dx = 20: layer-mean pressure error {err:.4} of rho0 g H (worst frame of t = 0.5-1; single particles {single:.4} at t = 1), surface {:.4}, max speed {v:.2e} sqrt(gH)",
             represented_surface(&s)
         );
-        // Measured 0.0023 at H/dx = 20 (0.0026 with the dry walls above the
-        // surface in the sums; 0.0252 before: at h/dx = 1.3 the
-        // lattice gradient sum of Wendland C2 is 0.974, and the column
-        // needed a 2.6 % steeper gradient; the "free-surface offset" was
-        // that). The issue's bound: 1 %.
+        // Measured 0.0026 at H/dx = 20, at the preset's h/dx = 1.39 with
+        // the pressure force over the lattice's gradient moment (`wcsph`
+        // module doc); without that factor 0.0097 at 1.40 (moment 0.9905)
+        // and 0.0023 at 1.5 (0.0026 with the dry walls above the surface
+        // in the sums; 0.0252 at h/dx = 1.3, where the moment is 0.974 and
+        // the column needed a 2.6 % steeper gradient: the "free-surface
+        // offset" was that). The issue's bound: 1 %.
         assert!(
             err < 0.01,
             "layer-mean pressure deviates from rho0 g (H - y) by {err:.4} of rho0 g H"
@@ -1532,8 +1571,14 @@ mod tests {
     /// Max speed / sqrt(g H) of a tank of depth 1 at H/dx = `1 / h`, frames
     /// every 0.25 to `end` from the hydrostatic start.
     fn tank_speed_history(method: &str, h: f64, end: f64) -> Vec<f64> {
-        let sc = scene("sph2d", "hydrostatic_tank", h, end, method);
-        let mut s = Liquid::<2>::new(LiquidConfig::<2>::from_scene(&sc).unwrap());
+        tank_run::<2>(method, h, end).0
+    }
+
+    /// [`tank_speed_history`] in `D` dimensions, with the final state.
+    fn tank_run<const D: usize>(method: &str, h: f64, end: f64) -> (Vec<f64>, Liquid<D>) {
+        let solver = if D == 2 { "sph2d" } else { "sph3d" };
+        let sc = scene(solver, "hydrostatic_tank", h, end, method);
+        let mut s = Liquid::<D>::new(LiquidConfig::<D>::from_scene(&sc).unwrap());
         let frames = run_to(
             &mut s,
             (0..=(end / 0.25).round() as usize)
@@ -1546,11 +1591,11 @@ mod tests {
             .collect();
         let shown: Vec<String> = hist.iter().map(|v| format!("{v:.2e}")).collect();
         eprintln!(
-            "tank {method:?} H/dx = {}: max speed / sqrt(gH) every 0.25: {}",
+            "tank {D}D {method:?} H/dx = {}: max speed / sqrt(gH) every 0.25: {}",
             1.0 / h,
             shown.join(" ")
         );
-        hist
+        (hist, s)
     }
 
     /// Asserts the settling target on `hist` (frames every 0.25): below
@@ -1566,57 +1611,110 @@ mod tests {
     }
 
     /// The issue's settling target: below 1e-3 sqrt(g H) in every frame
-    /// from t = 0.5 to 2. Measured (wcsph): 1.5e-3 at t = 0.25 (the start's
-    /// transient), then 0.53, 0.42, 0.30, 0.22, 0.31, 0.19, 0.35 e-3. It
-    /// was 2.8e-3 at t = 0.5 and 3.3e-3 at t = 2 while the dry walls above
-    /// the surface stayed in the sums (the module doc of `wcsph`):
-    /// their suction drove a pair of cells along the side walls. Past the
-    /// window, and sooner at finer resolution, a mode of the whole column
-    /// grows: the ignored test below.
+    /// from t = 0.5 to 2, at H/dx = 20 (the preset's h/dx = 1.39 under
+    /// wcsph, [`tank_h_ratio`]). Measured: 5.8e-4 at t = 0.25 (the start's
+    /// transient), then 0.26, 0.16, 0.17, 0.07, 0.13, 0.12, 0.10 e-3. At h/dx = 1.5 (the
+    /// general default, before the preset had its own) 1.5e-3 at t = 0.25,
+    /// then 0.2-0.5e-3 to t = 2. It was 2.8e-3 at t = 0.5 and 3.3e-3 at
+    /// t = 2 while the dry walls above the surface stayed in the sums (the
+    /// module doc of `wcsph`): their suction drove a pair of cells along
+    /// the side walls.
     #[test]
     fn hydrostatic_tank_particles_stay_at_rest() {
         assert_at_rest(&tank_speed_history("", 0.05, 2.0));
     }
 
-    /// The same target over a longer window and at twice the resolution,
-    /// not met: a mode of the whole column grows from the settled state,
-    /// at about 2.2/s at H/dx = 20 (in 1e-3 sqrt(g H) every 0.25 from t =
-    /// 2.25: 0.60, 1.08, 1.89, 3.19, 4.74, 5.27, 5.06, 5.26, saturating
-    /// near 5e-3) and sooner and faster at H/dx = 40 (0.46 at t = 1, 2.01
-    /// at 1.25, 7.5 at 1.5). Measured unchanged with half the time step
-    /// and with the midpoint integrator (the semi-discrete scheme grows,
-    /// not the time stepping), with density diffusion and shifting off
-    /// (4.96e-3 at t = 4), and with the tank half or twice as wide;
-    /// Monaghan's alpha = 0.1 (default 0.02) delays it at H/dx = 40 (2.9e-3
-    /// at t = 2.75) without slowing its growth.
+    /// The same target over a longer window and at twice and four times
+    /// the resolution. Measured, in 1e-3 sqrt(g H): at H/dx = 20 at most 0.26
+    /// over t = 0.5-6, 0.03-0.07 over t = 4-6 (to t = 10: 0.012 at the end);
+    /// at H/dx = 40 at most 0.11 over t = 0.5-3 (to t = 5: 0.025-0.09 at
+    /// the end); at H/dx = 80 at most 0.07 over t = 0.5-1.5 (not run here:
+    /// it would take three times the rest of this test).
     ///
-    /// It is the transverse instability of the square lattice under a
-    /// positive pressure: linearised about the lattice, the pressure force
-    /// `-sum_j m (2 p / rho^2) grad W_ij` moves a displacement wave of
-    /// wavenumber `k` by `-(2 p m / rho^2) M(k)`, `M(k) = sum_j Hess W(x_j)
-    /// (1 - cos k . x_j)`, and the equation of state stiffens only the
-    /// compressive direction; a negative `M` across it grows at
-    /// `sqrt(2 p m |M| / rho^2)`, which scales as `sqrt(g (H - y)) / dx`
-    /// (2.2/s at H/dx = 20, 5.5/s at 40, as measured). For Wendland C2 at
-    /// h/dx = 1.5 the most unstable mode is a shear of columns 4.5
-    /// spacings long along x, uniform in depth: the pattern seen (pairs of
-    /// columns sliding up and down against each other). Over h/dx in 1.0
-    /// to 2.3 (steps of 0.05) the 2D lattice is stable for Wendland C2 only
-    /// at 1.0 and 2.0 and for the cubic spline only at 1.2; in 3D Wendland
-    /// C2 at 1.0-1.05 and 1.4-1.45 (the default 1.3 is not). Monaghan's
-    /// artificial pressure (`eps f^4`) adds short-range repulsion and
-    /// widens the unstable band. At `h_ratio = 2.0` the tank stays at
-    /// rest: at H/dx = 20 below 1e-3 from t = 1.5 to 4 (0.37-0.93e-3), at
-    /// H/dx = 40 from t = 0.75 to 3 (0.19-0.62e-3); but its start's
-    /// transient is 4x larger (6.5e-3 at t = 0.25, 1.3e-3 at t = 1, so
-    /// the window of the test above fails), the Poiseuille profile is 1.5 %
-    /// off instead of 0.7 %, and a step costs about 1.8x the pairs; 1.5
-    /// stays the default.
+    /// At h/dx = 1.5 a mode of the whole column grew from the settled
+    /// state, at about 2.2/s at H/dx = 20 (in 1e-3 sqrt(g H) every 0.25
+    /// from t = 2.25: 0.60, 1.08, 1.89, 3.19, 4.74, 5.27, 5.06, 5.26,
+    /// saturating near 5e-3) and sooner and faster at H/dx = 40 (0.46 at t
+    /// = 1, 2.01 at 1.25, 7.5 at 1.5); unchanged with half the time step
+    /// and with the midpoint integrator (the semi-discrete scheme grows,
+    /// not the time stepping), with density diffusion and shifting off,
+    /// and with the tank half or twice as wide. It is the shear
+    /// instability of the square lattice under a positive pressure
+    /// ([`lattice::lattice_shear_stiffness`]): the equation of state
+    /// stiffens only the displacements that change the density, and for
+    /// Wendland C2 at h/dx = 1.5 some that keep it have a negative
+    /// stiffness, growing at `sqrt(2 p m |M| / rho^2)`, which scales as
+    /// `sqrt(g (H - y)) / dx` (2.2/s at H/dx = 20, 5.5/s at 40, as
+    /// measured). The most unstable is a shear of columns 4.5 spacings
+    /// long along x, uniform in depth: the pattern seen (pairs of columns
+    /// sliding up and down against each other). At h/dx = 2.0, also a
+    /// stable lattice, the tank stays at rest too, but its start's
+    /// transient is 4x larger (6.5e-3 at t = 0.25, 1.3e-3 at t = 1) and a
+    /// step costs about 1.8x the pairs.
     #[test]
-    #[ignore = "wcsph: the square lattice's transverse mode grows past t = 2 at H/dx = 20 and past t = 1 at H/dx = 40 at h/dx = 1.5; target 1e-3 not met there"]
     fn hydrostatic_tank_particles_stay_at_rest_longer_and_finer() {
-        assert_at_rest(&tank_speed_history("", 0.05, 4.0));
-        assert_at_rest(&tank_speed_history("", 0.025, 2.0));
+        assert_at_rest(&tank_speed_history("", 0.05, 6.0));
+        assert_at_rest(&tank_speed_history("", 0.025, 3.0));
+    }
+
+    /// The 3D tank under wcsph at H/dx = 10 (the preset's h/dx = 1.42,
+    /// [`tank_h_ratio`]): at rest from t = 0.5 to 2 and its layer-mean
+    /// pressure within 1 % of rho0 g (H - y). Measured, in 1e-3 sqrt(g H) every 0.25: 2.54 at t
+    /// = 0.25 (the start), then 0.76, 0.64, 0.48, 0.63, 0.47, 0.22, 0.44;
+    /// the pressure 0.28 % off at t = 2 (to t = 3: 0.21-0.29e-3, 0.26 %). At h/dx =
+    /// 1.3 (the general 3D default, an unstable lattice) the speed grew
+    /// from t = 1 (in 1e-3 sqrt(g H) every 0.25 from t = 0.75: 0.39, 1.11,
+    /// 3.19, 8.91, 22.4, 47.9 at t = 2), the pressure 1.8 % off at t = 3;
+    /// at H/dx = 20 from t = 0.75 to 5-7.6e-2 at t = 1-1.25, the pressure
+    /// 2.2 % off at t = 2, against 2.6-4.8e-4 and 0.26 % at 1.42.
+    #[test]
+    fn hydrostatic_tank_3d_particles_stay_at_rest() {
+        let (hist, s) = tank_run::<3>("", 0.1, 2.0);
+        let (err, _) = hydrostatic_error(&s);
+        eprintln!("3D tank H/dx = 10: layer-mean pressure error {err:.4} of rho0 g H at t = 2");
+        assert_at_rest(&hist);
+        assert!(err < 0.01, "pressure {:.2} % off", 100.0 * err);
+    }
+
+    /// The preset's ratios of [`tank_h_ratio`] are stable lattices and the
+    /// general defaults ([`default_h_ratio`]) are not, for Wendland C2; the
+    /// cubic spline has no stable ratio in 3D over 1.0-2.5. Measured
+    /// (shear stiffness over `sum_j |F_j|`): Wendland C2 +2.8e-6 at 1.39 in
+    /// 2D (-4.1e-3 at 1.5), +6.4e-5 at 1.42 in 3D (-3.4e-2 at 1.3); cubic
+    /// spline +5.7e-5 at 1.2 in 2D (-8.6e-2 at 1.5), at best -1.6e-3 in 3D.
+    #[test]
+    fn tank_ratios_are_stable_lattices() {
+        let stiffness = |kind, d: usize, r: f64| match d {
+            2 => lattice::lattice_shear_stiffness::<2>(&FixedKernel::new(kind, 2, r), 1.0),
+            _ => lattice::lattice_shear_stiffness::<3>(&FixedKernel::new(kind, 3, r), 1.0),
+        };
+        let mut shown = Vec::new();
+        for kind in [KernelKind::WendlandC2, KernelKind::CubicSpline] {
+            for d in [2, 3] {
+                let general = stiffness(kind, d, default_h_ratio(d));
+                match tank_h_ratio(kind, d) {
+                    Some(r) => {
+                        let s = stiffness(kind, d, r);
+                        shown.push(format!(
+                            "{kind:?} {d}D {r}: {s:+.1e}, at {}: {general:+.1e}",
+                            default_h_ratio(d)
+                        ));
+                        assert!(s > -1e-5, "{kind:?} {d}D h/dx = {r}: stiffness {s:e}");
+                        if kind == KernelKind::WendlandC2 {
+                            assert!(general < -1e-3, "{kind:?} {d}D default: {general:e}");
+                        }
+                    }
+                    None => {
+                        let best = (0..=30)
+                            .map(|k| stiffness(kind, d, 1.0 + 0.05 * k as f64))
+                            .fold(f64::NEG_INFINITY, f64::max);
+                        shown.push(format!("{kind:?} {d}D: none, best {best:+.1e}"));
+                        assert!(best < -1e-3, "{kind:?} {d}D: a stable ratio ({best:e})");
+                    }
+                }
+            }
+        }
+        eprintln!("lattice shear stiffness: {}", shown.join("; "));
     }
 
     /// The 3D tank (H/dx = 20, the default h/dx = 1.3, 18308 particles) at
@@ -1792,7 +1890,8 @@ mod tests {
             "dam break 2D a/16: Martin & Moyce mean deviation {:.1}%",
             100.0 * dev
         );
-        // Measured 6.0 % (5.8 % with the dry walls above the column in the
+        // Measured 6.2 % (6.0 % without the pressure force's lattice
+        // factor, 5.8 % with the dry walls above the column in the
         // sums, 7.3 % at h/dx = 1.3); dfsph: dfsph_dam_break_2d.
         // The issue's bound: 8 %.
         assert!(
@@ -1858,7 +1957,8 @@ mod tests {
 
     /// The issue's target with the remedies on (density diffusion, and
     /// shifting with the carried fields corrected): peak speed / exact at
-    /// t = 2 measured 1.006 (kinetic energy 0.997 of exact). It was 0.854
+    /// t = 2 measured 1.006 (kinetic energy 0.997 of exact; 1.0135 without
+    /// the pressure force's lattice factor, `wcsph` module doc). It was 0.854
     /// with h/dx = 1.3, uncorrected shifting at A = 50 and Morris's
     /// 0.01 h^2 in the viscous term; the order of the causes, one
     /// ingredient at a time: h/dx 1.3 -> 1.5 (0.854 -> 1.030: at 1.3 the
@@ -1962,7 +2062,7 @@ mod tests {
         // (wcsph: 0.2 %). Two parts,
         // found at a density tolerance of 1e-6 (converged, 0.0125-0.013
         // before the first): the SPH gradient of a linear pressure is
-        // 0.77 % short on the lattice (`dfsph::lattice_gradient_moment`,
+        // 0.77 % short on the lattice (`lattice::lattice_gradient_moment`,
         // which the output now carries), and a level about a quarter of a
         // spacing above the represented surface, uniform in depth, from
         // the free surface's layers. At H/dx = 40 the steps sampled over
@@ -2006,7 +2106,7 @@ mod tests {
     /// its two properties, on the 2D tank's initial lattice: a linear field
     /// comes back exactly at every fluid particle (the walls and the free
     /// surface included) times the lattice's gradient moment
-    /// ([`dfsph::lattice_gradient_moment`], 0.9923), and alternate layers of +-1 (the mode the
+    /// ([`lattice::lattice_gradient_moment`], 0.9923), and alternate layers of +-1 (the mode the
     /// pressure operator cannot see) come back at the lattice's kernel
     /// average in the interior, 6.9 % for Wendland C2 at h/dx = 1.5.
     #[test]

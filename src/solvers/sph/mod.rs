@@ -8,6 +8,7 @@
 pub mod adami2012_walls;
 pub mod dfsph;
 pub mod gas1d;
+pub mod lattice;
 pub mod liquid;
 pub mod presets;
 pub mod sod;

@@ -9,7 +9,18 @@
 //! p = B ((rho / rho0)^7 - 1),  B = rho0 c0^2 / 7                     (Tait)
 //! ```
 //!
-//! `grad W_ij = F_ij (x_i - x_j)`. The density diffusion is that of
+//! `grad W_ij = F_ij (x_i - x_j)`. The pressure force is divided by the
+//! kernel gradient's first moment on the initial lattice, `c = -dx^D
+//! sum_j x_ja^2 F(x_j)` ([`super::lattice::lattice_gradient_sum`]; 1 in
+//! the continuum), so that the lattice's gradient of a linear pressure is
+//! exact: a column at rest then holds itself up with the pressure `rho0 g
+//! (H - y)` instead of one `1 / c` steeper (Wendland C2: `c` = 0.9974 at
+//! h/dx = 1.5, 0.9892 at 1.39, the tank preset's ratio, where the tank's
+//! pressure was 0.97 % off without the factor and is 0.26 % with it). A
+//! constant factor on every pair keeps the force antisymmetric. The
+//! Taylor-Green vortex at t = 2 (50 x 50) moved from 1.35 % to 0.61 %
+//! off, the 2D dam break's front from 6.0 % to 6.2 % off Martin & Moyce.
+//! The density diffusion is that of
 //! Molteni & Colagrossi (2009), `psi_ij = 2 (rho_j - rho_i) (x_j - x_i) /
 //! r^2`, between fluid particles only; under gravity with the hydrostatic
 //! density removed as in Fourtakas et al. (2019) and DualSPHysics,
@@ -76,6 +87,10 @@ pub struct Physics<const D: usize> {
     /// left out of the rates. Off for closed boxes, where a negative
     /// pressure is no sign of a surface.
     pub free_surface: bool,
+    /// Factor of the pressure force: `1 / c`, `c = -dx^D sum_j x_ja^2
+    /// F(x_j)` the first moment of the kernel gradient on the initial
+    /// lattice (1 in the continuum).
+    pub pressure_gradient_scale: f64,
 }
 
 /// The hydrostatic density `rho0 ((p_h / B) + 1)^(1/7)` of the Tait
@@ -176,7 +191,7 @@ pub fn rates<const D: usize>(
                     }
                     diff += ph.m / rj * 2.0 * drh * (-f);
                 }
-                let mut press = -ph.m * (pri + pj / (rj * rj)) * f;
+                let mut press = -ph.m * ph.pressure_gradient_scale * (pri + pj / (rj * rj)) * f;
                 if ph.alpha > 0.0 && vdx < 0.0 {
                     let mu = h * vdx / (r2 + eps);
                     let pi_ij = -ph.alpha * ph.c0 * mu / (0.5 * (ri + rj));
