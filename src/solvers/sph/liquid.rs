@@ -1103,7 +1103,7 @@ impl<const D: usize> Liquid<D> {
         // percentile of `k = p / rho`). The pressure force stiffens the
         // lattice displacements that keep the density, which the solves
         // do not see, into modes of frequency about sqrt(p / rho) / h
-        // (the transverse analysis of the ignored wcsph tank test), and
+        // (the shear analysis of [`lattice::lattice_shear_stiffness`]), and
         // the explicit step must resolve them. A tank at rest, bounded
         // before only by the force limit, ran at sqrt(p / rho) dt / h =
         // 0.9-1.3: its column bounced in a growing two-step cycle (3D at
@@ -1843,6 +1843,17 @@ mod tests {
     /// in the code. In 3D at h/dx = 1.3 and at 1.45 (a stable lattice)
     /// the tank moves at 1.6-7e-2 over t = 0.25-2; with (1) at 6-10e-3
     /// to t = 0.5, then 2-6e-2.
+    ///
+    /// Neither a stable lattice nor damping brings it to rest. At the wcsph
+    /// tank's h/dx = 1.39 ([`tank_h_ratio`]) it moved at 1-5.6e-3 from t = 2
+    /// to 24 (at 1.5, in the same run, below 1e-3 from t = 23.25). With the
+    /// velocities damped by `exp(-dt / tau)` every step for 10 s (tau =
+    /// 0.05, 0.2, 1 s) it still moved at 1-10e-3 while damped, and after
+    /// the release at tau = 0.2 it grew from 8.9e-4 at t = 10 to 3.9e-2 at
+    /// 12 (about 1.9/s, the lattice's shear mode, which the damping had
+    /// held back); at h/dx = 2.0 (a stable lattice) it stayed at 2-9e-3
+    /// under damping, its fastest particles 1-4 spacings under the surface
+    /// rearranging. The motion is driven at the surface, step by step.
     #[test]
     #[ignore = "dfsph: 1.2e-2 sqrt(gH) at t = 2 (surface layers fall, the square lattice rearranges); target 1e-3 not met"]
     fn dfsph_hydrostatic_tank_particles_stay_at_rest() {
