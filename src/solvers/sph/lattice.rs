@@ -335,6 +335,7 @@ mod tests {
         let kernel = FixedKernel::new(KernelKind::WendlandC2, 2, 1.5);
         let nodes = WaveNodes::<2>::new(&kernel, 1.0);
         let wrap = |d: f64| d - n as f64 * (d / n as f64).round();
+        let mut quarter = 0;
         for (k1, k2) in [(3usize, 1usize), (5, 2), (6, 0), (12, 12), (4, 9)] {
             let tau = 2.0 * std::f64::consts::PI / n as f64;
             let q = [tau * k1 as f64, tau * k2 as f64];
@@ -357,12 +358,8 @@ mod tests {
             };
             let force = |pts: &[[f64; 2]], i: usize| -> [f64; 2] {
                 let mut f = [0.0; 2];
-                for p in pts
-                    .iter()
-                    .enumerate()
-                    .filter(|&(j, _)| j != i)
-                    .map(|(_, p)| p)
-                {
+                // The node itself adds nothing: F(0) = 0.
+                for p in pts {
                     let d = [wrap(pts[i][0] - p[0]), wrap(pts[i][1] - p[1])];
                     let (_, fr) = kernel.w_and_grad(d[0].hypot(d[1]));
                     f[0] -= fr * d[0];
@@ -385,12 +382,10 @@ mod tests {
                     "q {q:?} axis {a}: brute force {brute:e}, M t {want:e}"
                 );
             }
-            // A node with q . x = pi / 2 (mod 2 pi), if the wave has one.
-            if let Some(i) = (0..n * n).find(|&c| {
-                let ph = q[0] * (c % n) as f64 + q[1] * (c / n) as f64;
-                ((ph - std::f64::consts::FRAC_PI_2).rem_euclid(2.0 * std::f64::consts::PI)).abs()
-                    < 1e-9
-            }) {
+            // A node with k . x = n / 4 (mod n), q . x = pi / 2 (mod 2 pi),
+            // if the wave has one (all but (12, 12)).
+            if let Some(i) = (0..n * n).find(|&c| (k1 * (c % n) + k2 * (c / n)) % n == n / 4) {
+                quarter += 1;
                 let rate = (density(&plus, i) - density(&minus, i)) / (2.0 * eps);
                 let along = [g[0] / gn, g[1] / gn];
                 let rate_g = (density(&moved(eps, along), i) - density(&moved(-eps, along), i))
@@ -405,5 +400,6 @@ mod tests {
                 );
             }
         }
+        assert_eq!(quarter, 4, "waves with a node a quarter wave on");
     }
 }

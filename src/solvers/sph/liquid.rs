@@ -480,11 +480,13 @@ pub struct Liquid<const D: usize> {
     kernel: FixedKernel,
     t: f64,
     mass: f64,
-    /// `dfsph`: the lattice's gradient moment
-    /// ([`lattice::lattice_gradient_moment`]), which turns the solves'
-    /// pressure into the one whose gradient the particles feel.
-    pressure_scale: f64,
-    wcsph_gradient_scale: f64,
+    /// The lattice's gradient moment at the particle volume `m / rho0`
+    /// ([`lattice::lattice_gradient_sum`] times it): the factor by which
+    /// the particles' gradient of a linear pressure misses the exact one.
+    /// `dfsph` reports its solves' pressure times it (the one whose exact
+    /// gradient the particles feel); `wcsph` divides its pressure force by
+    /// it.
+    gradient_moment: f64,
     pos: [Vec<f64>; D],
     vel: [Vec<f64>; D],
     rho: Vec<f64>,
@@ -623,13 +625,8 @@ impl<const D: usize> Liquid<D> {
         } else {
             config.rho0 * config.dx.powi(D as i32)
         };
-        let wcsph_gradient_scale = 1.0
-            / (lattice::lattice_gradient_sum::<D>(&kernel, config.dx) * config.dx.powi(D as i32));
-        let pressure_scale = if dfsph {
-            lattice::lattice_gradient_moment::<D>(&kernel, config.dx)
-        } else {
-            1.0
-        };
+        let gradient_moment =
+            lattice::lattice_gradient_sum::<D>(&kernel, config.dx) * mass / config.rho0;
         let mut df = if dfsph {
             Buffers::new(n)
         } else {
@@ -647,8 +644,7 @@ impl<const D: usize> Liquid<D> {
             kernel,
             t: 0.0,
             mass,
-            pressure_scale,
-            wcsph_gradient_scale,
+            gradient_moment,
             pos,
             vel,
             p: zeros(),
@@ -1031,7 +1027,7 @@ impl<const D: usize> Liquid<D> {
             g: self.config.gravity(self.t),
             hydrostatic: self.config.preset.rest_surface().is_some(),
             free_surface: self.config.preset.has_gravity(),
-            pressure_gradient_scale: self.wcsph_gradient_scale,
+            pressure_gradient_scale: 1.0 / self.gradient_moment,
         }
     }
 
@@ -1060,7 +1056,7 @@ impl<const D: usize> Liquid<D> {
     /// The reported pressure of the fluid particles, in the order of
     /// [`Self::fluid`]: the equation of state's for `wcsph`, for `dfsph`
     /// the solves' `rho (k + kv)` filtered by [`dfsph::reported_pressure`]
-    /// and scaled by the lattice's gradient moment (`pressure_scale`).
+    /// and scaled by the lattice's gradient moment (`gradient_moment`).
     fn fluid_pressure(&self) -> Vec<f64> {
         if self.is_dfsph() {
             let g = Geometry {
@@ -1070,7 +1066,7 @@ impl<const D: usize> Liquid<D> {
                 kernel: self.kernel,
             };
             let mut p = dfsph::reported_pressure(&g, &self.p);
-            p.iter_mut().for_each(|v| *v *= self.pressure_scale);
+            p.iter_mut().for_each(|v| *v *= self.gradient_moment);
             p
         } else {
             self.fluid().map(|i| self.p[i]).collect()
@@ -2129,7 +2125,7 @@ mod tests {
             s.p[i] = 3.0 + 2.0 * s.pos[0][i] - 5.0 * s.pos[1][i];
         }
         // The output is the filter's times the lattice's gradient moment.
-        let c = s.pressure_scale;
+        let c = s.gradient_moment;
         assert!((c - 0.9923).abs() < 1e-4, "gradient moment {c}");
         let linear = s
             .fluid_pressure()
