@@ -26,29 +26,13 @@
 //! (reach 1) or 3.7 (reach 2) distance evaluations per pair in 3D, and a
 //! copy. Nothing is allocated once the arrays have reached their size.
 
+use crate::core::parallel::DisjointWrites;
 use rayon::prelude::*;
 
 /// Chunks of the counting sort: fixed, so that the order is deterministic
 /// whatever the number of threads. Few, because the prefix sum is serial
 /// over `CHUNKS` times the cells (a fine grid has many, mostly empty).
 const CHUNKS: usize = 2;
-
-/// A raw pointer that may be shared across the sort's and the fill's
-/// threads, which write disjoint entries.
-#[derive(Clone, Copy)]
-struct SharedMut(*mut u32);
-// SAFETY: used only to write disjoint indices from different threads.
-unsafe impl Send for SharedMut {}
-unsafe impl Sync for SharedMut {}
-
-impl SharedMut {
-    /// # Safety
-    /// `i` is in bounds and no other thread writes entry `i`.
-    #[inline]
-    unsafe fn write(self, i: usize, v: u32) {
-        unsafe { *self.0.add(i) = v }
-    }
-}
 
 /// A uniform grid of cells over a box, periodic along chosen axes.
 #[derive(Debug, Clone)]
@@ -284,7 +268,7 @@ impl<const D: usize> CellList<D> {
         }
         self.cell_start[nc] = acc;
         self.order.resize(np, 0);
-        let out = SharedMut(self.order.as_mut_ptr());
+        let out = DisjointWrites::new(&mut self.order);
         self.counts
             .par_chunks_mut(nc)
             .enumerate()
@@ -683,7 +667,7 @@ impl NeighbourList {
             self.start[i + 1] += self.start[i];
         }
         self.idx.resize(self.start[np] as usize, 0);
-        let out = SharedMut(self.idx.as_mut_ptr());
+        let out = DisjointWrites::new(&mut self.idx);
         let start = &self.start;
         self.chunks[..n_chunks]
             .par_iter()

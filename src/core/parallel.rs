@@ -6,6 +6,42 @@
 //! mutable slices recursively with `rayon::join`, so it needs no heap
 //! allocation per call and works for any `F`.
 
+/// A slice that parallel tasks share to write entries no two of them
+/// write (a scatter to distinct indices: cells of a counting sort, the
+/// active walls of a sweep). Each write is `unsafe`: the caller
+/// guarantees the index is in bounds and written by one task only.
+pub struct DisjointWrites<T>(*mut T);
+
+impl<T> Clone for DisjointWrites<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+
+impl<T> Copy for DisjointWrites<T> {}
+
+// SAFETY: tasks write distinct entries only (the contract of `write`).
+unsafe impl<T: Send> Send for DisjointWrites<T> {}
+unsafe impl<T: Send> Sync for DisjointWrites<T> {}
+
+impl<T> DisjointWrites<T> {
+    /// Shares `out` for disjoint writes (its borrow ends here: the caller
+    /// keeps `out` untouched while the writes run).
+    pub fn new(out: &mut [T]) -> Self {
+        DisjointWrites(out.as_mut_ptr())
+    }
+
+    /// Writes `v` at `i`.
+    ///
+    /// # Safety
+    /// `i` is in bounds of the shared slice, which is still alive, and no
+    /// other thread reads or writes entry `i` meanwhile.
+    #[inline]
+    pub unsafe fn write(self, i: usize, v: T) {
+        unsafe { *self.0.add(i) = v }
+    }
+}
+
 /// Calls `f(start, outs)` in parallel on disjoint blocks of at most `block`
 /// consecutive indices; `outs[k]` is the sub-slice `[start, start + len)` of
 /// the `k`-th output. All outputs must have the same length.

@@ -81,6 +81,13 @@
 //! them. The no-slip velocity of the viscous term is Adami's
 //! ([`wall_velocity`], as [`super::adami2012_walls::no_slip_velocity`]).
 //!
+//! Free surface: a particle there has a summation density short of
+//! `rho0`; [`SurfaceDensity`] chooses whether it keeps that
+//! (Bender & Koschier) or at least the density continuity carries from the
+//! last solve (which holds a fluid at rest on its lattice); with the
+//! latter the dry walls above the surface ([`dry_walls`]) are left out of
+//! every sum, as in [`super::wcsph`].
+//!
 //! Layout: the fluid is the first `n_fluid` particles, cell-sorted every
 //! step; the walls follow, static, cell-sorted once. Only the fluid has
 //! rows of pairs ([`Pairs`]); the walls' rows are the transposed
@@ -103,6 +110,7 @@
 use rayon::prelude::*;
 
 use crate::core::neighbours::{run_distances, CellList};
+use crate::core::parallel::DisjointWrites;
 use crate::core::sph_kernels::FixedKernel;
 
 use super::lattice::{digits, for_lattice_neighbours};
@@ -164,6 +172,8 @@ pub struct Settings {
     pub iteration: Iteration,
     /// Chebyshev interval of the operator's spectrum ([`spectral_bounds`]).
     pub spectrum: (f64, f64),
+    /// The density of the free surface's particles.
+    pub surface: SurfaceDensity,
 }
 
 /// The iteration of the pressure solves.
@@ -176,6 +186,70 @@ pub enum Iteration {
     /// Projected Jacobi relaxed by [`relaxation`] (the papers' iteration).
     Jacobi,
 }
+
+/// The density a particle at the free surface (`h |sum_j V_j grad W_ij|`
+/// above [`SURFACE_GRADIENT`]) takes in the solves (`method.surface_density`).
+///
+/// A summation density is short of `rho0` at a free surface by
+/// construction: on the square lattice of a tank at rest the top row
+/// holds 75 % of a full kernel sum and the next one 98 %. With
+/// [`SurfaceDensity::Summation`] (Bender & Koschier's) those rows get no
+/// pressure from the projected solve and fall into the rows below until
+/// their sums reach `rho0`: by t = 2 the top two rows of the 2D tank have
+/// merged into one of twice the density, and the column rearranges in
+/// bursts (1-3e-2 sqrt(g H) over t = 0.25-4 at H/dx = 20).
+/// [`SurfaceDensity::Continuity`] gives such a particle the larger of its
+/// summation density and the density that continuity carries from the
+/// last step's density solve, `rho_i + dt Drho_i/Dt` (which that solve
+/// drove to `rho0` where it pushed, and below where the particle was let
+/// expand): a particle that is not separating keeps `rho0` and so its
+/// pressure, one that separates falls back to its summation density. The
+/// interior keeps the summation density (the continuity one would drift).
+/// With the continuity density the dry walls ([`dry_walls`]) leave the
+/// sums: held surface particles then see nothing above the surface at a
+/// side wall either. Under the summation density they stay: leaving them
+/// out changed neither the tank (1-3.9e-2 sqrt(g H) either way) nor the
+/// 2D dam break's front (6.8 % off Martin & Moyce), and it cost the 3D dam
+/// break at 1e4 particles 4-9 % of its throughput (2.5 to 3.4 divergence
+/// iterations per step over its first 40).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum SurfaceDensity {
+    /// The summation density everywhere.
+    #[default]
+    Summation,
+    /// At the free surface the larger of the summation density and the
+    /// continuity density of the last step's solve.
+    Continuity,
+}
+
+impl SurfaceDensity {
+    /// Names in the scene file, in the order of the variants.
+    pub const NAMES: &'static [&'static str] = &["summation", "continuity"];
+
+    /// The variant named `name`.
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "summation" => Some(SurfaceDensity::Summation),
+            "continuity" => Some(SurfaceDensity::Continuity),
+            _ => None,
+        }
+    }
+}
+
+/// Free-surface flag of [`SurfaceDensity::Continuity`]: `h |sum_j V_j
+/// grad W_ij|` (fluid and walls) above this, 0 inside a full support. On
+/// the 2D tank at h/dx = 1.39 the thresholds 0.02 and 0.05 flagged the same
+/// particles (the same run to the digit); at 0.1 the top rows were no
+/// longer all held and the tank moved at 2.3e-2 sqrt(g H) at t = 0.5.
+pub const SURFACE_GRADIENT: f64 = 0.05;
+
+/// A wall particle counts as dry ([`dry_walls`]) only farther than this
+/// many lattice spacings from every fluid particle: the wall next to a
+/// fluid particle (one spacing away across the wall's face) stays, so that
+/// a particle at the top of a side wall or falling along it keeps the
+/// wall's push. Without this distance, particles of the 2D dam break's
+/// collapsing column crossed the left wall at t = 0.45 (0.5 dx into it).
+pub const DRY_WALL_DISTANCE: f64 = 1.2;
 
 /// Constants of the step.
 #[derive(Debug, Clone, Copy)]
@@ -194,6 +268,8 @@ pub struct Physics<const D: usize> {
     pub g: [f64; D],
     /// Whether a free surface exists: pressures are clamped at 0.
     pub free_surface: bool,
+    /// The density of the particles at the free surface.
+    pub surface: SurfaceDensity,
     /// Fewest neighbours (self included) of a particle in the divergence
     /// solve.
     pub min_neighbours: usize,
@@ -460,6 +536,32 @@ impl Pairs {
         }
     }
 
+    /// Leaves the walls flagged in `dry` (per particle, walls from `nf`
+    /// on) out of every sum: their pairs' `W` and `F` in the fluid's rows
+    /// and their own rows' `W` become 0 (the walls stay active: their
+    /// extrapolated pressure and velocity are then 0 and unused). One
+    /// parallel pass over the fluid's pairs.
+    pub fn drop_walls(&mut self, nf: usize, dry: &[bool]) {
+        if !dry[nf..].contains(&true) {
+            return;
+        }
+        let n_chunks = self.rows.div_ceil(ROW_CHUNK);
+        self.chunks[..n_chunks].par_iter_mut().for_each(|c| {
+            for ((&j, w), f) in c.j.iter().zip(c.w.iter_mut()).zip(c.f.iter_mut()) {
+                if j as usize >= nf && dry[j as usize] {
+                    *w = 0.0;
+                    *f = 0.0;
+                }
+            }
+        });
+        for (k, &b) in self.active.iter().enumerate() {
+            if dry[b as usize] {
+                let (lo, hi) = (self.wall_start[k] as usize, self.wall_start[k + 1] as usize);
+                self.wall_w[lo..hi].fill(0.0);
+            }
+        }
+    }
+
     /// Number of pairs.
     pub fn len(&self) -> usize {
         self.total
@@ -503,23 +605,6 @@ impl WallRowsOut {
             *self.0.add(k) = j;
             *self.1.add(k) = w;
         }
-    }
-}
-
-/// Per-particle values written at the active walls' indices by the
-/// threads of a sweep over the active walls (distinct indices).
-#[derive(Clone, Copy)]
-struct Scatter(*mut f64);
-// SAFETY: used only to write distinct entries from different threads.
-unsafe impl Send for Scatter {}
-unsafe impl Sync for Scatter {}
-
-impl Scatter {
-    /// # Safety
-    /// `i` is in bounds and no other thread writes entry `i`.
-    #[inline]
-    unsafe fn write(self, i: usize, v: f64) {
-        unsafe { *self.0.add(i) = v }
     }
 }
 
@@ -624,6 +709,11 @@ pub struct Buffers<const D: usize> {
     pub interior: Vec<bool>,
     /// `1 / rho_i` (the walls' `1 / rho0`), set with the densities.
     pub inv_rho: Vec<f64>,
+    /// The continuity density of the last density solve, `rho_i + dt
+    /// Drho_i/Dt` ([`SurfaceDensity::Continuity`]; kept between steps).
+    pub rho_continuity: Vec<f64>,
+    /// Whether a wall particle is dry ([`dry_walls`]; per particle).
+    pub dry: Vec<bool>,
     /// Partial sums of the residual means, one per block of
     /// [`SUM_BLOCK`] fluid particles.
     partial: Vec<f64>,
@@ -662,6 +752,8 @@ impl<const D: usize> Buffers<D> {
             kw: vec![0.0; n],
             interior: vec![false; n],
             inv_rho: vec![0.0; n],
+            rho_continuity: vec![0.0; n],
+            dry: vec![false; n],
             partial: Vec::new(),
         }
     }
@@ -671,6 +763,7 @@ impl<const D: usize> Buffers<D> {
     pub fn permute(&mut self, cells: &CellList<D>, scratch: &mut Vec<f64>) {
         cells.permute_prefix(&mut self.kappa, scratch);
         cells.permute_prefix(&mut self.kappa_v, scratch);
+        cells.permute_prefix(&mut self.rho_continuity, scratch);
     }
 
     /// Applies the walls' one-time cell sort (`walls`, over the particles
@@ -682,8 +775,10 @@ impl<const D: usize> Buffers<D> {
 }
 
 /// Densities `rho_i = sum_j m W_ij` of the fluid (self, fluid and walls;
-/// the walls keep `rho0`), their inverses (`Buffers::inv_rho`), the
-/// factors `alpha_i` and the interior flags. One sweep over the pairs.
+/// the walls keep `rho0`; at the free surface under
+/// [`SurfaceDensity::Continuity`] at least `Buffers::rho_continuity`),
+/// their inverses (`Buffers::inv_rho`), the factors `alpha_i` and the
+/// interior flags. One sweep over the pairs.
 pub fn densities_and_factors<const D: usize>(
     g: &Geometry<D>,
     ph: &Physics<D>,
@@ -692,6 +787,10 @@ pub fn densities_and_factors<const D: usize>(
 ) {
     let w0 = g.kernel.w0();
     let nf = g.nf();
+    let continuity = ph.free_surface && ph.surface == SurfaceDensity::Continuity;
+    // `h |sum_j V_j grad W_ij| > SURFACE_GRADIENT` with `V = m / rho0`.
+    let surface = (SURFACE_GRADIENT * ph.rho0 / g.kernel.h()).powi(2);
+    let rho_c = &b.rho_continuity;
     rho[..nf]
         .par_iter_mut()
         .zip(b.factor[..nf].par_iter_mut())
@@ -704,7 +803,8 @@ pub fn densities_and_factors<const D: usize>(
             let mut count = 1;
             g.for_pairs(i, |j, d, w, f| {
                 sum_w += w;
-                count += 1;
+                // A dry wall's pairs are zeroed ([`Pairs::drop_walls`]).
+                count += usize::from(w > 0.0);
                 let mut g2 = 0.0;
                 for k in 0..D {
                     let gk = ph.m * f * d[k];
@@ -716,7 +816,11 @@ pub fn densities_and_factors<const D: usize>(
                 }
             });
             *r = ph.m * sum_w;
-            let den: f64 = grad.iter().map(|x| x * x).sum::<f64>() + sq;
+            let g2: f64 = grad.iter().map(|x| x * x).sum();
+            if continuity && g2 > surface {
+                *r = r.max(rho_c[i]);
+            }
+            let den = g2 + sq;
             *fac = if den > 1e-12 * ph.rho0 * ph.rho0 / (g.kernel.h() * g.kernel.h()) {
                 1.0 / den
             } else {
@@ -769,7 +873,7 @@ fn wall_kappa<const D: usize>(
     applied: &mut [f64],
     kr: &mut [f64],
 ) {
-    let (ap, out) = (Scatter(applied.as_mut_ptr()), Scatter(kr.as_mut_ptr()));
+    let (ap, out) = (DisjointWrites::new(applied), DisjointWrites::new(kr));
     let applied = &*applied;
     g.for_active_walls(|b, row, ws| {
         let xb = g.point(b);
@@ -815,7 +919,7 @@ fn apply_pressure<const D: usize>(
 ) {
     let nf = g.nf();
     let c = -dt * ph.m;
-    let out: [Scatter; D] = next.each_mut().map(|v| Scatter(v.as_mut_ptr()));
+    let out: [DisjointWrites<f64>; D] = next.each_mut().map(|v| DisjointWrites::new(v));
     let v = &*vel;
     (0..nf).into_par_iter().for_each(|i| {
         let ki = kr[i];
@@ -1070,7 +1174,16 @@ pub fn solve_density<const D: usize>(
     vel: &mut [Vec<f64>; D],
 ) -> (usize, f64) {
     let stop = (set.density_tolerance, 2, set.max_iterations);
-    solve(g, ph, set, rho, dt, Target::Density, stop, b, vel)
+    let out = solve(g, ph, set, rho, dt, Target::Density, stop, b, vel);
+    if ph.free_surface && ph.surface == SurfaceDensity::Continuity {
+        // The residual is `rho*_i - rho0` of the final velocities.
+        let nf = g.nf();
+        b.rho_continuity[..nf]
+            .par_iter_mut()
+            .zip(b.rate[..nf].par_iter())
+            .for_each(|(r, e)| *r = ph.rho0 + e);
+    }
+    out
 }
 
 /// The divergence-free solve on `vel` (after the position update and the
@@ -1121,11 +1234,52 @@ fn solve<const D: usize>(
     out
 }
 
+/// Flags in `b.dry` the dry walls under a free surface: the active walls
+/// whose Adami pressure extrapolated from the fluid's `k` with the
+/// hydrostatic term, `sum_f (k_f + g . (x_b - x_f)) W_bf`, is negative (the
+/// wall lies above the hydrostatic extension of the surface, where the
+/// mirrored fluid would be vacuum) and that lie farther than `near` from
+/// every fluid particle ([`DRY_WALL_DISTANCE`] spacings). Every other
+/// flag is cleared. [`Pairs::drop_walls`] then leaves them out of the
+/// sums, as [`super::wcsph`] does: a particle at the top of a side wall
+/// sees what the interior's top row sees, nothing above it. With the dry
+/// walls in the sums the top corners of the 2D tank were pushed down and
+/// away from the side walls (0.11 dx by t = 0.25) and started a sloshing
+/// wave. O(fluid + walls) to clear, one parallel sweep over the active
+/// walls' rows (about 10 flops per pair).
+pub fn dry_walls<const D: usize>(
+    g: &Geometry<D>,
+    ph: &Physics<D>,
+    k: &[f64],
+    near: f64,
+    b: &mut Buffers<D>,
+) {
+    b.dry.par_iter_mut().for_each(|d| *d = false);
+    let out = DisjointWrites::new(&mut b.dry);
+    g.for_active_walls(|w, row, ws| {
+        let xb = g.point(w);
+        let (mut sw, mut sk) = (0.0, 0.0);
+        let mut closest = f64::INFINITY;
+        for (&j, &wt) in row.iter().zip(ws) {
+            let (j, wt) = (j as usize, wt as f64);
+            let d = g.cells.delta(&xb, &g.point(j));
+            let gd: f64 = (0..D).map(|a| ph.g[a] * d[a]).sum();
+            closest = closest.min(d.iter().map(|x| x * x).sum::<f64>());
+            sw += wt;
+            sk += wt * (k[j].max(0.0) + gd);
+        }
+        if sw > 0.0 && sk < 0.0 && closest > near * near {
+            // SAFETY: active walls are distinct, each written by one task.
+            unsafe { out.write(w, true) };
+        }
+    });
+}
+
 /// Adami's no-slip velocity of the active walls into `vw`, `vw_b = 2 v_b -
 /// sum_f v_f W_bf / sum_f W_bf` (other entries untouched). One parallel
 /// sweep over the active walls' rows.
 pub fn wall_velocity<const D: usize>(g: &Geometry<D>, vel: &[Vec<f64>; D], vw: &mut [Vec<f64>; D]) {
-    let out: [Scatter; D] = vw.each_mut().map(|v| Scatter(v.as_mut_ptr()));
+    let out: [DisjointWrites<f64>; D] = vw.each_mut().map(|v| DisjointWrites::new(v));
     g.for_active_walls(|b, row, ws| {
         let mut sw = 0.0;
         let mut sv = [0.0; D];

@@ -28,7 +28,7 @@
 use rayon::prelude::*;
 
 use super::adami2012_walls::{extrapolate, WallInputs};
-use super::dfsph::{self, Buffers, Geometry, Pairs, Settings, SolveReport};
+use super::dfsph::{self, Buffers, Geometry, Pairs, Settings, SolveReport, SurfaceDensity};
 use super::lattice;
 use super::presets::{Layout, Preset, PRESETS};
 use super::wcsph::{hydrostatic_density, rates, shifting, Physics, State};
@@ -57,6 +57,7 @@ const DFSPH_KEYS: &[&str] = &[
     "divergence_tolerance",
     "max_iterations",
     "max_divergence_iterations",
+    "surface_density",
 ];
 
 /// The pressure method.
@@ -91,6 +92,15 @@ pub const DIVERGENCE_TOLERANCE: f64 = 0.1;
 /// divergence iterations per step against 6.0 + 1.0 at 0.1: a flow keeps
 /// [`DIVERGENCE_TOLERANCE`].
 pub const TANK_DIVERGENCE_TOLERANCE: f64 = 0.01;
+/// The `hydrostatic_tank` preset's default `method.density_tolerance`
+/// under `dfsph` (the general default is 5e-4, 0.05 %): the density
+/// solve's slack, different from step to step, pumps a column at rest.
+/// The 2D tank at H/dx = 20 (the preset's other defaults) moved at 1.9e-2
+/// sqrt(g H) at t = 2 with its pressure 3.7 % off (worst frame of t =
+/// 0.5-2) at 5e-4, 5.1e-3 and 2.7 % at 1e-4, and stays below 8.6e-4 from
+/// t = 0.25 to 12 at 1e-5, 0.86 % off (at 1e-6 below 2.5e-4, 0.76 %; at
+/// H/dx = 40 the same column needs 1e-6: 2-7e-3 at 1e-5).
+pub const TANK_DENSITY_TOLERANCE: f64 = 1e-5;
 
 /// Default `method.h_ratio` (smoothing length over spacing): 1.5 in 2D,
 /// 1.3 in 3D. On the initial lattice the kernel-gradient sum
@@ -112,8 +122,8 @@ pub fn default_h_ratio(dim: usize) -> f64 {
     }
 }
 
-/// Default `method.h_ratio` of `hydrostatic_tank` under `wcsph`, where
-/// the kernel has one: a ratio at which the initial square (cubic) lattice
+/// Default `method.h_ratio` of `hydrostatic_tank` (both pressure
+/// methods), where the kernel has one: a ratio at which the initial square (cubic) lattice
 /// is stable at rest under pressure ([`lattice::lattice_shear_stiffness`]
 /// not negative), near the middle of its window. Wendland C2: 1.39 in 2D
 /// (window 1.38-1.39 on the analysis' grid, 1.37-1.40 on a coarser one),
@@ -124,10 +134,11 @@ pub fn default_h_ratio(dim: usize) -> f64 {
 /// below 3e-4 sqrt(g H) to t = 10 at H/dx = 20 and to t = 5 at H/dx = 40,
 /// decaying to 2e-5. A flow disorders the lattice and keeps the general
 /// default, which is more accurate there: Taylor-Green at t = 2 is 0.6 %
-/// off at 1.5 and 8 % at 1.4, Poiseuille 0.66 % and 1.0 %. `dfsph` keeps
-/// it too: its tank moves for other reasons (its surface layers, the
-/// ignored `dfsph_hydrostatic_tank_particles_stay_at_rest`), and at 1.4
-/// its pressure was 1.15 % off instead of 0.96 %.
+/// off at 1.5 and 8 % at 1.4, Poiseuille 0.66 % and 1.0 %. `dfsph`'s tank
+/// needs the stable lattice too: with its other tank defaults at h/dx =
+/// 1.5 the shear of columns grew from t = 2.5 (6e-3 sqrt(g H) at t =
+/// 3.25), at 1.39 it stays below 8.6e-4 to t = 12
+/// (`dfsph_hydrostatic_tank_particles_stay_at_rest`).
 pub fn tank_h_ratio(kernel: KernelKind, dim: usize) -> Option<f64> {
     match (kernel, dim) {
         (KernelKind::WendlandC2, 2) => Some(1.39),
@@ -276,7 +287,7 @@ impl<const D: usize> LiquidConfig<D> {
         let kname = m.choice("kernel", "wendland_c2", KernelKind::NAMES);
         let kernel = KernelKind::from_name(&kname).unwrap_or(KernelKind::WendlandC2);
         let tank = matches!(preset, Some(Preset::HydrostaticTank { .. }));
-        let h_default = (tank && !dfsph)
+        let h_default = tank
             .then(|| tank_h_ratio(kernel, D))
             .flatten()
             .unwrap_or(default_h_ratio(D));
@@ -332,7 +343,11 @@ impl<const D: usize> LiquidConfig<D> {
         let max_density_error = m.f64("max_density_error", 0.1, Bound::Within(1e-4, 1.0));
         let pressure = if dfsph {
             Pressure::Dfsph(Settings {
-                density_tolerance: m.f64("density_tolerance", 5e-4, Bound::Within(1e-7, 0.1)),
+                density_tolerance: m.f64(
+                    "density_tolerance",
+                    if tank { TANK_DENSITY_TOLERANCE } else { 5e-4 },
+                    Bound::Within(1e-7, 0.1),
+                ),
                 divergence_tolerance: m.f64(
                     "divergence_tolerance",
                     if tank {
@@ -346,6 +361,11 @@ impl<const D: usize> LiquidConfig<D> {
                 max_divergence_iterations: m.usize("max_divergence_iterations", 100, 1, 100_000),
                 iteration: dfsph::Iteration::default(),
                 spectrum: dfsph::spectral_bounds::<D>(&FixedKernel::new(kernel, D, h_ratio), 1.0),
+                surface: {
+                    let default = if tank { "continuity" } else { "summation" };
+                    let name = m.choice("surface_density", default, SurfaceDensity::NAMES);
+                    SurfaceDensity::from_name(&name).unwrap_or_default()
+                },
             })
         } else {
             Pressure::Wcsph
@@ -634,6 +654,8 @@ impl<const D: usize> Liquid<D> {
         };
         if dfsph {
             df.kappa = kappa;
+            // The fluid starts at rest density.
+            df.rho_continuity[..layout.fluid.len()].fill(config.rho0);
         }
         let mut s = Liquid {
             layout_lo: layout.lo,
@@ -708,6 +730,10 @@ impl<const D: usize> Liquid<D> {
             c_av: self.config.c0,
             g: self.config.gravity(self.t),
             free_surface,
+            surface: match self.config.pressure {
+                Pressure::Dfsph(set) => set.surface,
+                Pressure::Wcsph => SurfaceDensity::Summation,
+            },
             min_neighbours: self.min_neighbours,
             n_fluid: self.n_fluid,
         }
@@ -912,6 +938,20 @@ impl<const D: usize> Liquid<D> {
         self.cells.adopt_order();
         self.pairs
             .build(&self.pos, nf, &self.cells, &self.wall_cells, self.kernel);
+        let ph = self.dfsph_physics();
+        if ph.free_surface && ph.surface == SurfaceDensity::Continuity {
+            let g = Geometry {
+                pos: &self.pos,
+                pairs: &self.pairs,
+                cells: &self.cells,
+                kernel: self.kernel,
+            };
+            let near = dfsph::DRY_WALL_DISTANCE * self.config.dx;
+            let k = std::mem::take(&mut self.df.kappa);
+            dfsph::dry_walls(&g, &ph, &k, near, &mut self.df);
+            self.df.kappa = k;
+            self.pairs.drop_walls(nf, &self.df.dry);
+        }
     }
 
     /// `dfsph`: sorts the walls (the particles from `n_fluid` on) by cell,
@@ -1665,9 +1705,19 @@ mod tests {
     /// 2.2 % off at t = 2, against 2.6-4.8e-4 and 0.26 % at 1.42.
     #[test]
     fn hydrostatic_tank_3d_particles_stay_at_rest() {
-        let (hist, s) = tank_run::<3>("", 0.1, 2.0);
+        assert_tank_at_rest::<3>("", 0.1, 2.0);
+    }
+
+    /// Runs [`tank_run`] and asserts the settling target ([`assert_at_rest`])
+    /// and the layer-mean pressure of the final state within 1 % of rho0 g
+    /// (H - y).
+    fn assert_tank_at_rest<const D: usize>(method: &str, h: f64, end: f64) {
+        let (hist, s) = tank_run::<D>(method, h, end);
         let (err, _) = hydrostatic_error(&s);
-        eprintln!("3D tank H/dx = 10: layer-mean pressure error {err:.4} of rho0 g H at t = 2");
+        eprintln!(
+            "{D}D tank H/dx = {}: layer-mean pressure error {err:.4} of rho0 g H at t = {end}",
+            1.0 / h
+        );
         assert_at_rest(&hist);
         assert!(err < 0.01, "pressure {:.2} % off", 100.0 * err);
     }
@@ -1713,15 +1763,72 @@ mod tests {
         eprintln!("lattice shear stiffness: {}", shown.join("; "));
     }
 
-    /// The 3D tank (H/dx = 20, the default h/dx = 1.3, 18308 particles) at
-    /// the density tolerance 1e-5 to t = 1: it completes and its layer-mean
-    /// pressure stays within 1.5 % of rho0 g (H_s - y). Before the pressure
+    /// The dry walls of the 2D tank's hydrostatic start
+    /// ([`dfsph::dry_walls`]) are exactly the active walls above the free
+    /// surface, and the densities of the fluid ([`dfsph::densities_and_factors`]
+    /// after [`Pairs::drop_walls`]) are the brute-force kernel sums over the
+    /// fluid and the walls that are not dry, at least the continuity
+    /// density of the start (`rho0`) at the free surface: the top row
+    /// holds `rho0`, not the 75 % of a full kernel sum it has.
+    #[test]
+    fn dfsph_dry_walls_are_above_the_surface_and_out_of_the_sums() {
+        let sc = scene("sph2d", "hydrostatic_tank", 0.05, 1.0, DFSPH);
+        let s = Liquid::<2>::new(LiquidConfig::<2>::from_scene(&sc).unwrap());
+        let (nf, dx, rho0) = (s.n_fluid, s.config.dx, s.config.rho0);
+        let top = (0..nf).map(|i| s.pos[1][i]).fold(f64::MIN, f64::max);
+        let support = 2.0 * s.kernel.h();
+        let n = s.pos[0].len();
+        let dist =
+            |i: usize, j: usize| (s.pos[0][i] - s.pos[0][j]).hypot(s.pos[1][i] - s.pos[1][j]);
+        let mut dry = 0;
+        for b in nf..n {
+            let active = (0..nf).any(|f| dist(b, f) < support);
+            let above = s.pos[1][b] > top + 0.75 * dx;
+            assert_eq!(
+                s.df.dry[b],
+                active && above,
+                "wall at {:?}",
+                [s.pos[0][b] / dx, s.pos[1][b] / dx]
+            );
+            dry += usize::from(s.df.dry[b]);
+        }
+        assert!(dry > 0, "no dry wall");
+        let (mut worst, mut top_row, mut held) = (0.0f64, f64::MAX, 0);
+        for i in 0..nf {
+            let (mut sum, mut grad) = (0.0, [0.0; 2]);
+            for j in (0..n).filter(|&j| !s.df.dry[j]) {
+                let r = dist(i, j);
+                let (w, f) = s.kernel.w_and_grad(r);
+                sum += s.mass * w;
+                for (a, g) in grad.iter_mut().enumerate() {
+                    *g += s.mass / rho0 * f * (s.pos[a][i] - s.pos[a][j]);
+                }
+            }
+            let surface = s.kernel.h() * grad[0].hypot(grad[1]) > dfsph::SURFACE_GRADIENT;
+            held += usize::from(surface && sum < rho0);
+            let expect = if surface { sum.max(rho0) } else { sum };
+            worst = worst.max((s.rho[i] - expect).abs() / rho0);
+            if s.pos[1][i] > top - 0.5 * dx {
+                top_row = top_row.min(sum / rho0);
+            }
+        }
+        eprintln!("dry walls: {dry}; densities off the brute-force sums by {worst:.1e} rho0; top row's kernel sum {top_row:.3} rho0; {held} particles held at rho0");
+        assert!(worst < 1e-6, "densities off by {worst:.1e} rho0");
+        assert!(top_row < 0.8, "top row's kernel sum {top_row:.3} rho0");
+        assert_eq!(held, 2 * 20, "the top two rows are held");
+    }
+
+    /// The 3D tank (H/dx = 20, the preset's h/dx = 1.42) at the density
+    /// tolerance 1e-5 to t = 1: it completes and its layer-mean pressure
+    /// stays within 1 % of rho0 g (H_s - y). Measured 0.64, 0.37, 0.49,
+    /// 0.47 % at t = 0.25, 0.5, 0.75, 1. Before the preset's own ratio and
+    /// surface density (h/dx = 1.3, 18308 particles), and before the pressure
     /// limit of the time step ([`PRESSURE_COURANT`]) the column bounced in
     /// a growing two-step cycle from t = 0.2 and the run failed its density
     /// check at t = 0.45 (15 % compression at the 99th percentile).
-    /// Measured 1.21, 1.15, 0.75, 0.56 % at t = 0.25, 0.5, 0.75, 1 (the 3D
-    /// lattice's gradient moment is 0.970 at h/dx = 1.3); the particles
-    /// are not at rest: 2-7e-2 sqrt(g H), the square lattice rearranging.
+    /// At 1.3 it was 1.21, 1.15, 0.75, 0.56 % (the 3D lattice's gradient
+    /// moment is 0.970 there), the particles at 2-7e-2 sqrt(g H), the
+    /// square lattice rearranging.
     #[test]
     fn dfsph_hydrostatic_tank_3d_keeps_its_pressure() {
         let sc = scene("sph3d", "hydrostatic_tank", 0.05, 1.0, DFSPH_TANK_TIGHT);
@@ -1734,7 +1841,7 @@ mod tests {
         eprintln!("dfsph 3D tank H/dx = 20: layer-mean pressure error at t = 0.25-1: {errs:.4?}, dt limit {:?}", s.dt_limit);
         for (k, e) in errs.iter().enumerate() {
             assert!(
-                *e < 0.015,
+                *e < 0.01,
                 "pressure {:.2} % off at t = {}",
                 100.0 * e,
                 0.25 * (k + 1) as f64
@@ -1766,94 +1873,50 @@ mod tests {
         assert!(s.last_dt <= force * (1.0 + 1e-12), "last dt {}", s.last_dt);
     }
 
-    /// The same target for dfsph, not met: at the density tolerance 1e-5,
-    /// in 1e-3 sqrt(g H) every 0.25 from t = 0.25: 10.3, 21.5, 24.7, 16.6,
-    /// 19.7, 21.8, 15.1, 11.7. The rest of this paragraph was measured
-    /// before the pressure limit of the time step, under the force limit
-    /// (0.0216 s against 0.018): 10.4, 22.1, 24.4, 20.1,
-    /// 24.1, 26.9, 12.8, 7.9 (1.35e-2 at t = 2 at the tolerance 1e-4, and
-    /// 2.5-3e-3 mostly at 1e-6 over t = 4-10). The two layers under the
-    /// free surface, short of neighbours, fall by about half a spacing;
-    /// then the square lattice rearranges in bursts, columns sliding past
-    /// each other in the interior and the bottom row along the wall (the
-    /// fastest particles, t = 2-10). The lattice is the wcsph test's:
-    /// with the cubic spline at h/dx = 1.2, the ratio where its lattice is
-    /// stable, the tank settles below 1e-3 from t = 5.8 (3.5-8.8e-4 to t =
-    /// 9.3, 1.1-1.3e-3 at 9.7-10.5, 4.6-7.1e-4 to 11.7), but at H/dx = 40
-    /// the column collapses at t = 0.18 (the density guard: 18 %
-    /// compression at the 99th percentile, with about 18 neighbours).
-    /// Left to settle longer, the default (Wendland C2, h/dx = 1.5, at the
-    /// tolerance 1e-5) stays below 1e-3 from t = 17.5 to 32 (3.1-9.6e-4,
-    /// frames of 0.5), and from t = 20 to 32 with SPlisHSPlasH's viscosity
-    /// of 0.01 m^2/s; at H/dx = 40 it does not settle: 0.5-2.4e-2 to t =
-    /// 17, then a steady 4e-3 with the pressure 1.8 % off. There the
-    /// column bounces on the bottom wall in a two-step cycle: at t = 5-7
-    /// its mean vertical velocity flips between about +8.5e-3 and -8.5e-3
-    /// m/s from one step to the next (the centre of mass by 0.005
-    /// spacings), the upper three quarters moving together over a bottom
-    /// quarter compressed by 1-4e-4, and the pressure swings by about 10 %
-    /// with it: the frames 3-11 % short (by a deficit growing linearly
-    /// with depth) are one phase of the cycle. The cycle lives on the
-    /// solves' slack: re-solved to 1e-8 (about 9000 density iterations per
-    /// step) it decays, from 1e-2 to 1.5e-3 m/s in 12 steps; at 1e-5 it
-    /// persists, with or without the divergence solve's warm start. It is
-    /// the explicit step's instability on the pressure-stiffened lattice
-    /// (halving the step removed it), and the pressure limit
-    /// ([`PRESSURE_COURANT`]) keeps the H/dx = 40 tank at 0.6-1.2 % over
-    /// t = 0.7-6.5 (steps sampled) with the mean vertical velocity below
-    /// 2e-3 m/s.
-    /// Without that warm start the H/dx = 40 frames are 0.5-1.6 % off from
-    /// t = 0.75 to 10 (5.5 % at t = 0.5, 2-4 % at 10.5-12) and the speed a
-    /// steady 1.3e-2; at H/dx = 20 little changes (0.46-0.6 %). A
-    /// least-squares rescaling of the warm-started `k` along itself made
-    /// the cycle grow.
-    /// Tried without effect: the divergence solve's neighbour threshold
-    /// (60 % of a full support) lowered to 40 % or 0 (every frame as it
-    /// was at H/dx = 20), and a divergence solve bounded below by `-k` of
-    /// the density solve instead of 0 (so that it can take back the
-    /// velocity the density solve gives a compressed surface particle):
-    /// 7.5e-4 to 1.3e-2 over t = 5-10 at H/dx = 20, the same 6-8 % short
-    /// at H/dx = 40.
+    /// The same target for dfsph, at the preset's defaults (Wendland C2 at
+    /// h/dx = 1.39 ([`tank_h_ratio`]), the surface density
+    /// [`SurfaceDensity::Continuity`], the density tolerance
+    /// [`TANK_DENSITY_TOLERANCE`], the dry walls left out,
+    /// [`dfsph::dry_walls`]): below 1e-3 sqrt(g H) from t = 0.5 to 6 at
+    /// H/dx = 20, and at H/dx = 40 to t = 3 at the density tolerance 1e-6.
+    /// Measured, in 1e-3 sqrt(g H) every 0.25 from t = 0.25: at H/dx = 20
+    /// 0.37, 0.63, 0.74, 0.48, 0.49, 0.63, 0.68, 0.84, then 0.70-0.86 to t
+    /// = 6 (and to t = 12), the pressure 0.75 % off at t = 6; at H/dx = 40
+    /// (1e-6) 0.12, 0.17, 0.29, 0.54, 0.29, 0.29, 0.42, 0.30, 0.48, 0.35,
+    /// 0.48, 0.71 (0.70 % off at t = 4), at 1e-5 there 2-7e-3.
     ///
-    /// With the pressure limit (H/dx = 20): the top two rows, whose
-    /// lattice kernel sums are 74.8 % and 98.1 % of a full one, merge by
-    /// t = 2 into one row of twice the density at 19.0 spacings (from
-    /// 19.5 and 18.5) over rows lifted by 0.2-0.5 spacings, and the
-    /// column rests below 1e-3 from t = 19 (6-8e-4 to t = 40; from t =
-    /// 17.5 at alpha = 0.05, not by t = 30 at 0.1 or at the tolerance
-    /// 1e-6). Two ways of holding those rows up were tried. (1) Their
-    /// target density lowered to the half lattice's kernel sum at the
-    /// depth read from `|sum_j m grad W_ij| / m`. (2) The continuity
-    /// density, the density solve's predicted one, for particles where
-    /// that sum exceeds a tenth of the top row's. Both keep the rows on
-    /// the lattice. The speed at t = 2 falls to 3.4e-3 and 3.1e-3, the
-    /// density iterations from 66.5 to 23 a step, and the pressure error
-    /// to 0.87 % and 0.69 %. What still moves is the side walls' top
-    /// corners (1; leaving out the walls above the surface as well made
-    /// it worse, 2e-2 by t = 1.5) or columns of the interior sliding
-    /// past each other (2: the lattice mode of the wcsph tank; with the
-    /// cubic spline at 1.2 it stayed at 3-12e-3). Both also move the 2D
-    /// dam break's front to 8.4 % and 8.6 % off Martin & Moyce, past its
-    /// 8 % bound: the front leads the experiment at every point (by
-    /// 4.0-11.8 %), and the compacted surface layers slow it. Neither is
-    /// in the code. In 3D at h/dx = 1.3 and at 1.45 (a stable lattice)
-    /// the tank moves at 1.6-7e-2 over t = 0.25-2; with (1) at 6-10e-3
-    /// to t = 0.5, then 2-6e-2.
-    ///
-    /// Neither a stable lattice nor damping brings it to rest. At the wcsph
-    /// tank's h/dx = 1.39 ([`tank_h_ratio`]) it moved at 1-5.6e-3 from t = 2
-    /// to 24 (at 1.5, in the same run, below 1e-3 from t = 23.25). With the
-    /// velocities damped by `exp(-dt / tau)` every step for 10 s (tau =
-    /// 0.05, 0.2, 1 s) it still moved at 1-10e-3 while damped, and after
-    /// the release at tau = 0.2 it grew from 8.9e-4 at t = 10 to 3.9e-2 at
-    /// 12 (about 1.9/s, the lattice's shear mode, which the damping had
-    /// held back); at h/dx = 2.0 (a stable lattice) it stayed at 2-9e-3
-    /// under damping, its fastest particles 1-4 spacings under the surface
-    /// rearranging. The motion is driven at the surface, step by step.
+    /// Each of the three is needed. With the summation density at the
+    /// surface (Bender & Koschier's) the two rows under the surface, whose
+    /// lattice kernel sums are 74.8 % and 98.1 % of a full one, get no
+    /// pressure and fall into the rows below: by t = 2 the top two have
+    /// merged into one row of twice the density, and the square lattice
+    /// rearranges in bursts (1-3.9e-2 over t = 0.25-6; before the dry walls
+    /// 1.2e-2 at t = 2, and below 1e-3 only from t = 17.5 to 32 at h/dx =
+    /// 1.5). With the continuity density but the dry walls in the sums, the
+    /// top corners were pushed down and away from the side walls (0.11 dx
+    /// by t = 0.25) and started the tank's sloshing wave (period 1.1 s,
+    /// 1-4e-3 over t = 0.25-6, barely damped: a physical wave of an
+    /// inviscid fluid). Without the dry walls but without the continuity
+    /// density, a top-corner particle crossed the side wall at t = 0.95.
+    /// At h/dx = 1.5 (the general 2D default, an unstable lattice) the
+    /// shear of columns of the wcsph tank grew from t = 2.5 (to 6e-3 at
+    /// t = 3.25). At the density tolerance 1e-4 the solve's slack pumped
+    /// the column to 5-12e-3; at 1e-6 it stays below 2.5e-4 at H/dx = 20.
     #[test]
-    #[ignore = "dfsph: 1.2e-2 sqrt(gH) at t = 2 (surface layers fall, the square lattice rearranges); target 1e-3 not met"]
     fn dfsph_hydrostatic_tank_particles_stay_at_rest() {
-        assert_at_rest(&tank_speed_history(DFSPH_TANK_TIGHT, 0.05, 2.0));
+        assert_tank_at_rest::<2>(DFSPH, 0.05, 6.0);
+        assert_tank_at_rest::<2>(DFSPH_TANK_FINE, 0.025, 3.0);
+    }
+
+    /// The 3D tank under dfsph at H/dx = 10 (the preset's h/dx = 1.42) at
+    /// the density tolerance 1e-6: at rest from t = 0.5 to 2 and its
+    /// layer-mean pressure within 1 %. Measured, in 1e-3 sqrt(g H) every
+    /// 0.25 from t = 0.25: 0.92, 0.42, 0.29, 0.30, 0.36, 0.33, 0.42, 0.30;
+    /// the pressure 0.51 % off at t = 2. At the preset's 1e-5: 1.04, 1.01,
+    /// 0.86, 0.77, 0.40, 0.37, 0.53, 0.70 (0.55 %).
+    #[test]
+    fn dfsph_hydrostatic_tank_3d_particles_stay_at_rest() {
+        assert_tank_at_rest::<3>(DFSPH_TANK_FINE, 0.1, 2.0);
     }
 
     fn dam_history<const D: usize>(
@@ -2020,6 +2083,9 @@ mod tests {
     /// The tank's method at a tenth of [`DFSPH_TANK`]'s density tolerance
     /// (0.001 %): the tolerance the pressure test needs (`dfsph_hydrostatic_tank`).
     const DFSPH_TANK_TIGHT: &str = dfsph_method!("1e-5");
+    /// The tank's method at the density tolerance 1e-6, which a column at
+    /// rest needs at H/dx = 40 (`dfsph_hydrostatic_tank_particles_stay_at_rest`).
+    const DFSPH_TANK_FINE: &str = dfsph_method!("1e-6");
 
     /// Runs `s` to `end` in frames of `every`, returning the frames' mean
     /// density-solve and divergence-solve iterations and the largest final
@@ -2059,12 +2125,12 @@ mod tests {
             1.0 / h,
             s.dt_limit
         );
-        // Measured: worst frame 0.0096 (t = 0.5; frames of t = 0.5-2: 0.96,
-        // 0.90, 0.91, 0.87, 0.76, 0.67, 0.70 %), 0.0070 at t = 2 with
-        // single particles at 0.0158, 66.5 density iterations in the
-        // frames' last steps (41.5 over frames of 0.1) under the pressure
-        // limit of the time step (0.89-0.63 % and 19.4 under the force
-        // limit, 0.0216 s against 0.018 now); layer mean
+        // Measured at the preset's defaults (h/dx = 1.39, the continuity
+        // surface density, dry walls left out): worst frame 0.0086, 0.0073
+        // at t = 2 with single particles at 0.0075, 10.6 + 1.0 iterations
+        // in the frames' last steps. Before those (h/dx = 1.5, summation
+        // surface density): worst frame 0.0096, 0.0070 at t = 2 with
+        // single particles at 0.0158, 66.5 density iterations; layer mean
         // against the surface the particles represent, at H/dx = 20
         // (wcsph: 0.2 %). Two parts,
         // found at a density tolerance of 1e-6 (converged, 0.0125-0.013
@@ -2085,28 +2151,12 @@ mod tests {
             err < 0.01,
             "layer-mean pressure deviates from rho0 g (H - y) by {err:.4} of rho0 g H"
         );
-        // Measured 1.17e-2 sqrt(gH) at t = 2 (8.2e-3 under the force
-        // limit): the settling target 1e-3 is missed (wcsph: 3.5e-4); the
-        // column's square lattice rearranges (the ignored test below).
-        // Bound: 5e-2.
-        assert!(v < 5e-2, "max speed {v:.2e} sqrt(gH) after settling");
+        // Measured 8.4e-4 sqrt(gH) at t = 2 (1.17e-2 with the summation
+        // surface density at h/dx = 1.5); the settling target of
+        // `dfsph_hydrostatic_tank_particles_stay_at_rest`: 1e-3.
+        assert!(v < 1e-3, "max speed {v:.2e} sqrt(gH) after settling");
         // Every frame's last density solve reached its tolerance (1e-5).
         assert!(worst <= 1e-5, "density solve ended at {worst:.2e}");
-    }
-
-    /// The tank with `dfsph` at its defaults (density tolerance 0.05 %, the
-    /// preset's divergence tolerance [`TANK_DIVERGENCE_TOLERANCE`]): the
-    /// layer-mean pressure of every frame of t = 0.5-2 within 2 %.
-    /// Measured 1.57 %; 11.0 % at the flows' divergence tolerance 0.1/s,
-    /// where the column breathes on the solve's slack.
-    #[test]
-    fn dfsph_hydrostatic_tank_at_the_defaults() {
-        let (err, s, _) = tank_pressure_error("[method]\npressure = \"dfsph\"", 2.0);
-        eprintln!(
-            "dfsph tank at the defaults: worst frame {err:.4}, dt limit {:?}",
-            s.dt_limit
-        );
-        assert!(err < 0.02, "layer-mean pressure {:.2} % off", 100.0 * err);
     }
 
     /// `dfsph`'s reported pressure ([`dfsph::reported_pressure`]) against
@@ -2118,7 +2168,13 @@ mod tests {
     /// average in the interior, 6.9 % for Wendland C2 at h/dx = 1.5.
     #[test]
     fn dfsph_reported_pressure_keeps_linear_fields_and_damps_the_layer_mode() {
-        let sc = scene("sph2d", "hydrostatic_tank", 0.05, 1.0, DFSPH_TANK);
+        let sc = scene(
+            "sph2d",
+            "hydrostatic_tank",
+            0.05,
+            1.0,
+            concat!(dfsph_method!("1e-4"), "\nh_ratio = 1.5"),
+        );
         let mut s = Liquid::<2>::new(LiquidConfig::<2>::from_scene(&sc).unwrap());
         let fluid: Vec<usize> = s.fluid().collect();
         for &i in &fluid {
