@@ -7,38 +7,62 @@
 //! allocation per call and works for any `F`.
 
 /// A slice that parallel tasks share to write entries no two of them
-/// write (a scatter to distinct indices: cells of a counting sort, the
-/// active walls of a sweep). Each write is `unsafe`: the caller
-/// guarantees the index is in bounds and written by one task only.
-pub struct DisjointWrites<T>(*mut T);
+/// touch (a scatter to distinct indices: cells of a counting sort, the
+/// active walls of a sweep). It holds the slice's mutable borrow, so the
+/// slice itself cannot be used meanwhile; each access is `unsafe`: the
+/// caller guarantees that no other task reads or writes that entry.
+pub struct DisjointWrites<'a, T> {
+    ptr: *mut T,
+    len: usize,
+    _slice: std::marker::PhantomData<&'a mut [T]>,
+}
 
-impl<T> Clone for DisjointWrites<T> {
+impl<T> Clone for DisjointWrites<'_, T> {
     fn clone(&self) -> Self {
         *self
     }
 }
 
-impl<T> Copy for DisjointWrites<T> {}
+impl<T> Copy for DisjointWrites<'_, T> {}
 
-// SAFETY: tasks write distinct entries only (the contract of `write`).
-unsafe impl<T: Send> Send for DisjointWrites<T> {}
-unsafe impl<T: Send> Sync for DisjointWrites<T> {}
+// SAFETY: tasks access distinct entries only (the contract of `write` and
+// `read`); a write moves a `T` in from the writing thread.
+unsafe impl<T: Send> Send for DisjointWrites<'_, T> {}
+unsafe impl<T: Send> Sync for DisjointWrites<'_, T> {}
 
-impl<T> DisjointWrites<T> {
-    /// Shares `out` for disjoint writes (its borrow ends here: the caller
-    /// keeps `out` untouched while the writes run).
-    pub fn new(out: &mut [T]) -> Self {
-        DisjointWrites(out.as_mut_ptr())
+impl<'a, T> DisjointWrites<'a, T> {
+    /// Shares `out` for disjoint accesses while the result lives.
+    pub fn new(out: &'a mut [T]) -> Self {
+        DisjointWrites {
+            ptr: out.as_mut_ptr(),
+            len: out.len(),
+            _slice: std::marker::PhantomData,
+        }
     }
 
-    /// Writes `v` at `i`.
+    /// Writes `v` at `i` (panics out of bounds).
     ///
     /// # Safety
-    /// `i` is in bounds of the shared slice, which is still alive, and no
-    /// other thread reads or writes entry `i` meanwhile.
+    /// No other task reads or writes entry `i` meanwhile.
     #[inline]
     pub unsafe fn write(self, i: usize, v: T) {
-        unsafe { *self.0.add(i) = v }
+        assert!(i < self.len, "index {i} out of {}", self.len);
+        // SAFETY: in bounds; exclusive by the caller's contract.
+        unsafe { *self.ptr.add(i) = v }
+    }
+
+    /// Reads entry `i` (panics out of bounds).
+    ///
+    /// # Safety
+    /// No other task writes entry `i` meanwhile.
+    #[inline]
+    pub unsafe fn read(self, i: usize) -> T
+    where
+        T: Copy,
+    {
+        assert!(i < self.len, "index {i} out of {}", self.len);
+        // SAFETY: in bounds; no concurrent write by the caller's contract.
+        unsafe { *self.ptr.add(i) }
     }
 }
 
@@ -86,6 +110,23 @@ where
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rayon::prelude::*;
+
+    #[test]
+    fn disjoint_writes_scatter_to_every_index_once() {
+        let n = 10_000;
+        let mut out = vec![0usize; n];
+        let w = DisjointWrites::new(&mut out);
+        // A permutation: 7919 is prime to n.
+        (0..n).into_par_iter().for_each(|i| {
+            let k = (i * 7919) % n;
+            // SAFETY: `k` is distinct for distinct `i`.
+            unsafe { w.write(k, i + w.read(k)) };
+        });
+        for (k, &v) in out.iter().enumerate() {
+            assert_eq!((v * 7919) % n, k);
+        }
+    }
 
     #[test]
     fn blocks_cover_every_index_once() {

@@ -62,7 +62,13 @@
 //! 1e5 particles it took 3.0 and 2.5 iterations a step instead of 14.0
 //! and 13.2, but 3.8 and 7.2 divergence iterations instead of 1.0. The
 //! 3D tank was then 3.7 % off its hydrostatic pressure at t = 0.25
-//! (bound 1.5 %), so the residual counts `|e|` on the active set.
+//! (bound 1.5 %), so the residual counts `|e|` on the active set. Tried
+//! again with the tank's continuity surface density: over the first 30
+//! steps at 5e4 particles 2.4 + 4.4 iterations instead of 6.4 + 3.1 (1.2x
+//! the throughput, 1.0x over the first 40 at 1e4), but the 2D tank at
+//! the density tolerance 1e-5 was 18.8 % off its hydrostatic pressure and
+//! moved at 1e-1 sqrt(g H), the 3D tank 8.5-9.7 % off: particles short of
+//! density that the solve pushes too hard go uncounted.
 //!
 //! Walls: the dummy particles of Adami et al. (2012) are static
 //! contributors. They add `m W_ib` to the density and `m grad W_ib . v_i`
@@ -86,7 +92,8 @@
 //! (Bender & Koschier) or at least the density continuity carries from the
 //! last solve (which holds a fluid at rest on its lattice); with the
 //! latter the dry walls above the surface ([`dry_walls`]) are left out of
-//! every sum, as in [`super::wcsph`].
+//! every sum, as in [`super::wcsph`] but only farther than
+//! [`DRY_WALL_DISTANCE`] from the fluid.
 //!
 //! Layout: the fluid is the first `n_fluid` particles, cell-sorted every
 //! step; the walls follow, static, cell-sorted once. Only the fluid has
@@ -710,9 +717,11 @@ pub struct Buffers<const D: usize> {
     /// `1 / rho_i` (the walls' `1 / rho0`), set with the densities.
     pub inv_rho: Vec<f64>,
     /// The continuity density of the last density solve, `rho_i + dt
-    /// Drho_i/Dt` ([`SurfaceDensity::Continuity`]; kept between steps).
+    /// Drho_i/Dt` ([`SurfaceDensity::Continuity`] only, else empty; kept
+    /// between steps).
     pub rho_continuity: Vec<f64>,
-    /// Whether a wall particle is dry ([`dry_walls`]; per particle).
+    /// Whether a wall particle is dry ([`dry_walls`]; per particle, with
+    /// [`SurfaceDensity::Continuity`] only, else empty).
     pub dry: Vec<bool>,
     /// Partial sums of the residual means, one per block of
     /// [`SUM_BLOCK`] fluid particles.
@@ -752,8 +761,8 @@ impl<const D: usize> Buffers<D> {
             kw: vec![0.0; n],
             interior: vec![false; n],
             inv_rho: vec![0.0; n],
-            rho_continuity: vec![0.0; n],
-            dry: vec![false; n],
+            rho_continuity: Vec::new(),
+            dry: Vec::new(),
             partial: Vec::new(),
         }
     }
@@ -763,7 +772,9 @@ impl<const D: usize> Buffers<D> {
     pub fn permute(&mut self, cells: &CellList<D>, scratch: &mut Vec<f64>) {
         cells.permute_prefix(&mut self.kappa, scratch);
         cells.permute_prefix(&mut self.kappa_v, scratch);
-        cells.permute_prefix(&mut self.rho_continuity, scratch);
+        if !self.rho_continuity.is_empty() {
+            cells.permute_prefix(&mut self.rho_continuity, scratch);
+        }
     }
 
     /// Applies the walls' one-time cell sort (`walls`, over the particles
@@ -874,7 +885,6 @@ fn wall_kappa<const D: usize>(
     kr: &mut [f64],
 ) {
     let (ap, out) = (DisjointWrites::new(applied), DisjointWrites::new(kr));
-    let applied = &*applied;
     g.for_active_walls(|b, row, ws| {
         let xb = g.point(b);
         let (mut sw, mut sk) = (0.0, 0.0);
@@ -894,9 +904,9 @@ fn wall_kappa<const D: usize>(
         if ph.free_surface {
             kb = kb.max(0.0);
         }
-        let before = if reset { 0.0 } else { applied[b] };
-        // SAFETY: active walls are distinct, each written by one thread;
-        // `applied[b]` is read by that thread only.
+        // SAFETY: active walls are distinct: entry `b` of `applied` and
+        // `kr` is read and written by this task only.
+        let before = if reset { 0.0 } else { unsafe { ap.read(b) } };
         unsafe {
             ap.write(b, kb);
             out.write(b, (kb - before) / ph.rho0);

@@ -83,15 +83,6 @@ const PRESSURE_COURANT: f64 = 0.75;
 /// density change rate `(Drho/Dt) / rho0` the divergence-free solve
 /// iterates down to, in 1/s.
 pub const DIVERGENCE_TOLERANCE: f64 = 0.1;
-/// The `hydrostatic_tank` preset's default `method.divergence_tolerance`:
-/// a column at rest breathes on the divergence solve's slack, and its
-/// pressure carries the breathing. With every other setting at its
-/// default, the 2D tank at H/dx = 20 was 11.0 % off (worst frame of t =
-/// 0.5-2) at 0.1/s, 9.5 % at 0.03, 1.57 % at 0.01 and 1.14 % at 0.003. On
-/// the 3D dam break at 1e4 particles 0.01 takes 3.7 + 9.7 density and
-/// divergence iterations per step against 6.0 + 1.0 at 0.1: a flow keeps
-/// [`DIVERGENCE_TOLERANCE`].
-pub const TANK_DIVERGENCE_TOLERANCE: f64 = 0.01;
 /// The `hydrostatic_tank` preset's default `method.density_tolerance`
 /// under `dfsph` (the general default is 5e-4, 0.05 %): the density
 /// solve's slack, different from step to step, pumps a column at rest.
@@ -99,7 +90,13 @@ pub const TANK_DIVERGENCE_TOLERANCE: f64 = 0.01;
 /// sqrt(g H) at t = 2 with its pressure 3.7 % off (worst frame of t =
 /// 0.5-2) at 5e-4, 5.1e-3 and 2.7 % at 1e-4, and stays below 8.6e-4 from
 /// t = 0.25 to 12 at 1e-5, 0.86 % off (at 1e-6 below 2.5e-4, 0.76 %; at
-/// H/dx = 40 the same column needs 1e-6: 2-7e-3 at 1e-5).
+/// H/dx = 40 the same column needs 1e-6: 2-7e-3 at 1e-5). There the
+/// divergence solve takes its one iteration at the flows' tolerance
+/// [`DIVERGENCE_TOLERANCE`] (0.1/s, 0.03 and 0.01 gave the same run to the
+/// digit); before the tank had its own density tolerance and surface
+/// density (5e-4, summation, h/dx = 1.5) the column breathed on the
+/// divergence solve's slack (11.0 % off at 0.1/s, 1.57 % at 0.01, which
+/// the preset then defaulted to).
 pub const TANK_DENSITY_TOLERANCE: f64 = 1e-5;
 
 /// Default `method.h_ratio` (smoothing length over spacing): 1.5 in 2D,
@@ -350,21 +347,25 @@ impl<const D: usize> LiquidConfig<D> {
                 ),
                 divergence_tolerance: m.f64(
                     "divergence_tolerance",
-                    if tank {
-                        TANK_DIVERGENCE_TOLERANCE
-                    } else {
-                        DIVERGENCE_TOLERANCE
-                    },
+                    DIVERGENCE_TOLERANCE,
                     Bound::Within(1e-7, 1e3),
                 ),
                 max_iterations: m.usize("max_iterations", 100, 2, 100_000),
                 max_divergence_iterations: m.usize("max_divergence_iterations", 100, 1, 100_000),
                 iteration: dfsph::Iteration::default(),
                 spectrum: dfsph::spectral_bounds::<D>(&FixedKernel::new(kernel, D, h_ratio), 1.0),
-                surface: {
+                surface: if free_surface {
                     let default = if tank { "continuity" } else { "summation" };
                     let name = m.choice("surface_density", default, SurfaceDensity::NAMES);
                     SurfaceDensity::from_name(&name).unwrap_or_default()
+                } else {
+                    if m.has("surface_density") {
+                        m.error(
+                            "surface_density",
+                            "used only by presets with a free surface (gravity)",
+                        );
+                    }
+                    SurfaceDensity::Summation
                 },
             })
         } else {
@@ -654,8 +655,13 @@ impl<const D: usize> Liquid<D> {
         };
         if dfsph {
             df.kappa = kappa;
-            // The fluid starts at rest density.
-            df.rho_continuity[..layout.fluid.len()].fill(config.rho0);
+            if let Pressure::Dfsph(set) = config.pressure {
+                if set.surface == SurfaceDensity::Continuity {
+                    // The fluid starts at rest density.
+                    df.rho_continuity = vec![config.rho0; n];
+                    df.dry = vec![false; n];
+                }
+            }
         }
         let mut s = Liquid {
             layout_lo: layout.lo,
@@ -1818,6 +1824,49 @@ mod tests {
         assert_eq!(held, 2 * 20, "the top two rows are held");
     }
 
+    /// The fields `dfsph` keeps between steps (the warm starts `k`, `kv`
+    /// and the continuity density) follow their particles through the
+    /// fluid's cell sort: tagged with the particles' ids, then the
+    /// particles moved by up to half a spacing and sorted again.
+    #[test]
+    fn dfsph_kept_fields_follow_the_cell_sort() {
+        let sc = scene(
+            "sph2d",
+            "dam_break",
+            1.0 / 16.0,
+            0.1,
+            "[method]\npressure = \"dfsph\"\nsurface_density = \"continuity\"",
+        );
+        let mut s = Liquid::<2>::new(LiquidConfig::<2>::from_scene(&sc).unwrap());
+        run_to(&mut s, vec![0.0, 0.1]);
+        let (nf, dx) = (s.n_fluid, s.config.dx);
+        let before: Vec<u32> = s.id[..nf].to_vec();
+        for i in 0..nf {
+            let id = s.id[i] as f64;
+            s.df.kappa[i] = id;
+            s.df.kappa_v[i] = id + 0.5;
+            s.df.rho_continuity[i] = id + 0.25;
+            s.pos[0][i] += 0.5 * dx * (1.7 * id).sin();
+            s.pos[1][i] += 0.5 * dx * (2.3 * id).cos();
+        }
+        s.sort_and_search();
+        let moved = (0..nf).filter(|&i| s.id[i] != before[i]).count();
+        assert!(
+            moved > nf / 4,
+            "only {moved} of {nf} particles changed place"
+        );
+        for i in 0..nf {
+            let id = s.id[i] as f64;
+            assert_eq!(s.df.kappa[i], id, "k of particle {i}");
+            assert_eq!(s.df.kappa_v[i], id + 0.5, "kv of particle {i}");
+            assert_eq!(
+                s.df.rho_continuity[i],
+                id + 0.25,
+                "continuity density of particle {i}"
+            );
+        }
+    }
+
     /// The 3D tank (H/dx = 20, the preset's h/dx = 1.42) at the density
     /// tolerance 1e-5 to t = 1: it completes and its layer-mean pressure
     /// stays within 1 % of rho0 g (H_s - y). Measured 0.64, 0.37, 0.49,
@@ -2384,7 +2433,9 @@ mod tests {
             );
             assert!(cheb_err <= tol, "{name}: Chebyshev ended at {cheb_err:.2e}");
             assert!(jac_err <= tol, "{name}: Jacobi ended at {jac_err:.2e}");
-            // Measured 5.4 against 39.3 (tank) and 4.8 against 10.4 (dam
+            // Measured 3.3 against 10.7 (tank, at the preset's h/dx = 1.39
+            // and continuity surface density; 5.4 against 39.3 at 1.5 with
+            // the summation one) and 4.8 against 10.4 (dam
             // break) with the relaxation 2 / hi = 0.40 under the pressure
             // limit of the time step (4.5 against 16.1 and 5.4 against
             // 13.6 before it; at 0.5: 14.3 and 10.9); the 3D dam break at
@@ -2487,5 +2538,24 @@ mod tests {
         assert!(LiquidConfig::<3>::from_scene(&sc)
             .unwrap_err()
             .names("preset"));
+        for (preset, value, expected) in [
+            (
+                "dam_break",
+                "\"magic\"",
+                "method.surface_density: unknown value \"magic\"",
+            ),
+            (
+                "taylor_green",
+                "\"continuity\"",
+                "method.surface_density: used only by presets with a free surface",
+            ),
+        ] {
+            let sc = Scene::parse(&format!(
+                "name = \"t\"\nsolver = \"sph2d\"\npreset = \"{preset}\"\n[method]\npressure = \"dfsph\"\nsurface_density = {value}\n[time]\nend = 1"
+            ))
+            .unwrap();
+            let e = LiquidConfig::<2>::from_scene(&sc).unwrap_err().to_string();
+            assert!(e.contains(expected), "{e}");
+        }
     }
 }
