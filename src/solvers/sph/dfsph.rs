@@ -284,6 +284,14 @@ pub struct Physics<const D: usize> {
     pub n_fluid: usize,
 }
 
+impl<const D: usize> Physics<D> {
+    /// Whether the free surface's particles take the continuity density
+    /// ([`SurfaceDensity::Continuity`]; then the dry walls leave the sums).
+    pub fn holds_surface(&self) -> bool {
+        self.free_surface && self.surface == SurfaceDensity::Continuity
+    }
+}
+
 /// The pairs inside the kernel support with their kernel values, built
 /// once per step straight from the cell lists ([`Pairs::build`]) and read
 /// by every sweep of the step (densities, both solves' iterations,
@@ -798,7 +806,7 @@ pub fn densities_and_factors<const D: usize>(
 ) {
     let w0 = g.kernel.w0();
     let nf = g.nf();
-    let continuity = ph.free_surface && ph.surface == SurfaceDensity::Continuity;
+    let continuity = ph.holds_surface();
     // `h |sum_j V_j grad W_ij| > SURFACE_GRADIENT` with `V = m / rho0`.
     let surface = (SURFACE_GRADIENT * ph.rho0 / g.kernel.h()).powi(2);
     let rho_c = &b.rho_continuity;
@@ -886,21 +894,7 @@ fn wall_kappa<const D: usize>(
 ) {
     let (ap, out) = (DisjointWrites::new(applied), DisjointWrites::new(kr));
     g.for_active_walls(|b, row, ws| {
-        let xb = g.point(b);
-        let (mut sw, mut sk) = (0.0, 0.0);
-        for (&j, &w) in row.iter().zip(ws) {
-            let w = w as f64;
-            let j = j as usize;
-            let gd: f64 = if hydrostatic {
-                let dx = g.cells.delta(&xb, &g.point(j));
-                (0..D).map(|a| ph.g[a] * dx[a]).sum()
-            } else {
-                0.0
-            };
-            sw += w;
-            sk += w * (k[j] + gd);
-        }
-        let mut kb = if sw > 0.0 { sk / sw } else { 0.0 };
+        let mut kb = extrapolated_k(g, ph, (b, row, ws), |j| k[j], hydrostatic);
         if ph.free_surface {
             kb = kb.max(0.0);
         }
@@ -912,6 +906,38 @@ fn wall_kappa<const D: usize>(
             out.write(b, (kb - before) / ph.rho0);
         }
     });
+}
+
+/// Adami's extrapolation of `k` to wall `b` from its fluid neighbours
+/// `row` (kernel values `ws`): `sum_f (k_f + g . (x_b - x_f)) W_bf / sum_f
+/// W_bf`, without the `g` term unless `hydrostatic`, 0 without neighbours;
+/// not clamped. About 8 flops per pair.
+#[inline]
+fn extrapolated_k<const D: usize>(
+    g: &Geometry<D>,
+    ph: &Physics<D>,
+    (b, row, ws): (usize, &[u32], &[f32]),
+    k: impl Fn(usize) -> f64,
+    hydrostatic: bool,
+) -> f64 {
+    let xb = g.point(b);
+    let (mut sw, mut sk) = (0.0, 0.0);
+    for (&j, &w) in row.iter().zip(ws) {
+        let (j, w) = (j as usize, w as f64);
+        let gd: f64 = if hydrostatic {
+            let dx = g.cells.delta(&xb, &g.point(j));
+            (0..D).map(|a| ph.g[a] * dx[a]).sum()
+        } else {
+            0.0
+        };
+        sw += w;
+        sk += w * (k(j) + gd);
+    }
+    if sw > 0.0 {
+        sk / sw
+    } else {
+        0.0
+    }
 }
 
 /// `v_next_i = v_i - dt [sum_j m (kr_i + kr_j) grad W_ij]` for the fluid,
@@ -1185,7 +1211,7 @@ pub fn solve_density<const D: usize>(
 ) -> (usize, f64) {
     let stop = (set.density_tolerance, 2, set.max_iterations);
     let out = solve(g, ph, set, rho, dt, Target::Density, stop, b, vel);
-    if ph.free_surface && ph.surface == SurfaceDensity::Continuity {
+    if ph.holds_surface() {
         // The residual is `rho*_i - rho0` of the final velocities.
         let nf = g.nf();
         b.rho_continuity[..nf]
@@ -1245,40 +1271,33 @@ fn solve<const D: usize>(
 }
 
 /// Flags in `b.dry` the dry walls under a free surface: the active walls
-/// whose Adami pressure extrapolated from the fluid's `k` with the
-/// hydrostatic term, `sum_f (k_f + g . (x_b - x_f)) W_bf`, is negative (the
-/// wall lies above the hydrostatic extension of the surface, where the
-/// mirrored fluid would be vacuum) and that lie farther than `near` from
-/// every fluid particle ([`DRY_WALL_DISTANCE`] spacings). Every other
-/// flag is cleared. [`Pairs::drop_walls`] then leaves them out of the
-/// sums, as [`super::wcsph`] does: a particle at the top of a side wall
-/// sees what the interior's top row sees, nothing above it. With the dry
-/// walls in the sums the top corners of the 2D tank were pushed down and
-/// away from the side walls (0.11 dx by t = 0.25) and started a sloshing
-/// wave. O(fluid + walls) to clear, one parallel sweep over the active
-/// walls' rows (about 10 flops per pair).
-pub fn dry_walls<const D: usize>(
-    g: &Geometry<D>,
-    ph: &Physics<D>,
-    k: &[f64],
-    near: f64,
-    b: &mut Buffers<D>,
-) {
+/// whose Adami pressure extrapolated from the density solve's `k`
+/// (`b.kappa`, clamped at 0) with the hydrostatic term
+/// ([`extrapolated_k`]) is negative (the wall lies above the hydrostatic
+/// extension of the surface, where the mirrored fluid would be vacuum) and
+/// that lie farther than `near` from every fluid particle
+/// ([`DRY_WALL_DISTANCE`] spacings). Every other flag is cleared.
+/// [`Pairs::drop_walls`] then leaves them out of the sums, as
+/// [`super::wcsph`] does: a particle at the top of a side wall sees what
+/// the interior's top row sees, nothing above it. With the dry walls in
+/// the sums the top corners of the 2D tank were pushed down and away from
+/// the side walls (0.11 dx by t = 0.25) and started a sloshing wave.
+/// O(fluid + walls) to clear, one parallel sweep over the active walls'
+/// rows (about 8 flops per pair, and a distance per pair of the walls
+/// with a negative pressure).
+pub fn dry_walls<const D: usize>(g: &Geometry<D>, ph: &Physics<D>, near: f64, b: &mut Buffers<D>) {
     b.dry.par_iter_mut().for_each(|d| *d = false);
-    let out = DisjointWrites::new(&mut b.dry);
+    let (k, out) = (&b.kappa, DisjointWrites::new(&mut b.dry));
     g.for_active_walls(|w, row, ws| {
-        let xb = g.point(w);
-        let (mut sw, mut sk) = (0.0, 0.0);
-        let mut closest = f64::INFINITY;
-        for (&j, &wt) in row.iter().zip(ws) {
-            let (j, wt) = (j as usize, wt as f64);
-            let d = g.cells.delta(&xb, &g.point(j));
-            let gd: f64 = (0..D).map(|a| ph.g[a] * d[a]).sum();
-            closest = closest.min(d.iter().map(|x| x * x).sum::<f64>());
-            sw += wt;
-            sk += wt * (k[j].max(0.0) + gd);
+        if extrapolated_k(g, ph, (w, row, ws), |j| k[j].max(0.0), true) >= 0.0 {
+            return;
         }
-        if sw > 0.0 && sk < 0.0 && closest > near * near {
+        let xb = g.point(w);
+        let far = row.iter().all(|&j| {
+            let d = g.cells.delta(&xb, &g.point(j as usize));
+            d.iter().map(|x| x * x).sum::<f64>() > near * near
+        });
+        if far {
             // SAFETY: active walls are distinct, each written by one task.
             unsafe { out.write(w, true) };
         }

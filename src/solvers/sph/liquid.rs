@@ -945,7 +945,7 @@ impl<const D: usize> Liquid<D> {
         self.pairs
             .build(&self.pos, nf, &self.cells, &self.wall_cells, self.kernel);
         let ph = self.dfsph_physics();
-        if ph.free_surface && ph.surface == SurfaceDensity::Continuity {
+        if ph.holds_surface() {
             let g = Geometry {
                 pos: &self.pos,
                 pairs: &self.pairs,
@@ -953,9 +953,7 @@ impl<const D: usize> Liquid<D> {
                 kernel: self.kernel,
             };
             let near = dfsph::DRY_WALL_DISTANCE * self.config.dx;
-            let k = std::mem::take(&mut self.df.kappa);
-            dfsph::dry_walls(&g, &ph, &k, near, &mut self.df);
-            self.df.kappa = k;
+            dfsph::dry_walls(&g, &ph, near, &mut self.df);
             self.pairs.drop_walls(nf, &self.df.dry);
         }
     }
