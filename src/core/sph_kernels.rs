@@ -12,7 +12,9 @@
 //! dispatch with a `match` (one predictable branch per call).
 //!
 //! Cost: a kernel value or derivative is a handful of flops (no
-//! transcendental functions, no division beyond the cached `1/h`).
+//! transcendental functions, no division beyond the cached `1/h`), and no
+//! branch: the piecewise shapes are sums of truncated powers, so loops over
+//! pairs vectorise ([`FixedKernel::w_and_grad_squared`]).
 
 /// The dimensionless shape `f(q)` of a kernel, `q = r / h`.
 pub trait KernelShape: Copy + Send + Sync + 'static {
@@ -24,6 +26,17 @@ pub trait KernelShape: Copy + Send + Sync + 'static {
     fn df(q: f64, dim: usize) -> f64;
     /// Normalisation `sigma_D` so that `W` integrates to 1 in `dim` dimensions.
     fn sigma(dim: usize) -> f64;
+}
+
+/// `max(t, 0)` as one select (the shapes' truncated powers, without a
+/// branch, so that a loop over pairs vectorises).
+#[inline(always)]
+fn positive(t: f64) -> f64 {
+    if t > 0.0 {
+        t
+    } else {
+        0.0
+    }
 }
 
 /// Monaghan's cubic B-spline, support `2h`.
@@ -44,25 +57,15 @@ impl KernelShape for CubicSpline {
     const SUPPORT: f64 = 2.0;
     #[inline]
     fn f(q: f64, _dim: usize) -> f64 {
-        if q < 1.0 {
-            1.0 - 1.5 * q * q + 0.75 * q * q * q
-        } else if q < 2.0 {
-            let t = 2.0 - q;
-            0.25 * t * t * t
-        } else {
-            0.0
-        }
+        // 1 - 1.5 q^2 + 0.75 q^3 below 1, 0.25 (2 - q)^3 to 2: the
+        // truncated powers, without a branch.
+        let (a, b) = (positive(1.0 - q), positive(2.0 - q));
+        0.25 * b * b * b - a * a * a
     }
     #[inline]
     fn df(q: f64, _dim: usize) -> f64 {
-        if q < 1.0 {
-            -3.0 * q + 2.25 * q * q
-        } else if q < 2.0 {
-            let t = 2.0 - q;
-            -0.75 * t * t
-        } else {
-            0.0
-        }
+        let (a, b) = (positive(1.0 - q), positive(2.0 - q));
+        3.0 * a * a - 0.75 * b * b
     }
     fn sigma(dim: usize) -> f64 {
         match dim {
@@ -77,10 +80,7 @@ impl KernelShape for WendlandC2 {
     const SUPPORT: f64 = 2.0;
     #[inline]
     fn f(q: f64, dim: usize) -> f64 {
-        if q >= 2.0 {
-            return 0.0;
-        }
-        let t = 1.0 - 0.5 * q;
+        let t = positive(1.0 - 0.5 * q);
         if dim == 1 {
             t * t * t * (1.5 * q + 1.0)
         } else {
@@ -89,10 +89,7 @@ impl KernelShape for WendlandC2 {
     }
     #[inline]
     fn df(q: f64, dim: usize) -> f64 {
-        if q >= 2.0 {
-            return 0.0;
-        }
-        let t = 1.0 - 0.5 * q;
+        let t = positive(1.0 - 0.5 * q);
         if dim == 1 {
             -3.0 * q * t * t
         } else {
@@ -113,24 +110,17 @@ impl KernelShape for QuinticSpline {
     #[inline]
     fn f(q: f64, _dim: usize) -> f64 {
         let p5 = |t: f64| {
-            if t > 0.0 {
-                let t2 = t * t;
-                t2 * t2 * t
-            } else {
-                0.0
-            }
+            let t = positive(t);
+            let t2 = t * t;
+            t2 * t2 * t
         };
         p5(3.0 - q) - 6.0 * p5(2.0 - q) + 15.0 * p5(1.0 - q)
     }
     #[inline]
     fn df(q: f64, _dim: usize) -> f64 {
         let p4 = |t: f64| {
-            if t > 0.0 {
-                let t2 = t * t;
-                t2 * t2
-            } else {
-                0.0
-            }
+            let t2 = positive(t) * positive(t);
+            t2 * t2
         };
         -5.0 * p4(3.0 - q) + 30.0 * p4(2.0 - q) - 75.0 * p4(1.0 - q)
     }
@@ -345,6 +335,31 @@ impl FixedKernel {
         };
         (self.norm * f, g)
     }
+
+    /// [`FixedKernel::w_and_grad`] of every squared distance in `r2` (each
+    /// inside the support), rounded to single precision into `w` and `f`
+    /// (as long as `r2`): one loop per shape, monomorphised, without a
+    /// branch (it vectorises). About 15 flops, a square root and a
+    /// division per entry.
+    pub fn w_and_grad_squared(&self, r2: &[f64], w: &mut [f32], f: &mut [f32]) {
+        fn each<S: KernelShape>(k: &FixedKernel, r2: &[f64], w: &mut [f32], f: &mut [f32]) {
+            let (inv_h, dim, eps) = (k.inv_h, k.dim, 1e-12 * k.h);
+            let (norm, norm_g) = (k.norm, k.norm * k.inv_h);
+            for ((&r2, w), f) in r2.iter().zip(w.iter_mut()).zip(f.iter_mut()) {
+                let r = r2.sqrt();
+                let q = r * inv_h;
+                let inv_r = if r > eps { 1.0 / r } else { 0.0 };
+                *w = (norm * S::f(q, dim)) as f32;
+                *f = (norm_g * S::df(q, dim) * inv_r) as f32;
+            }
+        }
+        debug_assert!(w.len() == r2.len() && f.len() == r2.len());
+        match self.kind {
+            KernelKind::CubicSpline => each::<CubicSpline>(self, r2, w, f),
+            KernelKind::WendlandC2 => each::<WendlandC2>(self, r2, w, f),
+            KernelKind::QuinticSpline => each::<QuinticSpline>(self, r2, w, f),
+        }
+    }
 }
 
 #[cfg(test)]
@@ -477,6 +492,84 @@ mod tests {
                     "{} {dim}D at h/dx = 1.3: sum W = {sum:.5}, sum dW/dx = {gsum:.5}",
                     kind.name()
                 );
+            }
+        }
+    }
+
+    /// The shapes' piecewise definitions, as written in the papers (one
+    /// branch per piece), against the branch-free truncated powers.
+    fn piecewise(kind: KernelKind, q: f64, dim: usize) -> (f64, f64) {
+        match kind {
+            KernelKind::CubicSpline if q < 1.0 => (
+                1.0 - 1.5 * q * q + 0.75 * q * q * q,
+                -3.0 * q + 2.25 * q * q,
+            ),
+            KernelKind::CubicSpline if q < 2.0 => {
+                let t = 2.0 - q;
+                (0.25 * t * t * t, -0.75 * t * t)
+            }
+            KernelKind::WendlandC2 if q < 2.0 => {
+                let t = 1.0 - 0.5 * q;
+                if dim == 1 {
+                    (t.powi(3) * (1.5 * q + 1.0), -3.0 * q * t * t)
+                } else {
+                    (t.powi(4) * (2.0 * q + 1.0), -5.0 * q * t.powi(3))
+                }
+            }
+            KernelKind::QuinticSpline if q < 3.0 => {
+                let pieces: [(f64, f64); 3] = [(3.0, 1.0), (2.0, -6.0), (1.0, 15.0)];
+                pieces
+                    .iter()
+                    .filter(|(a, _)| q < *a)
+                    .fold((0.0, 0.0), |(f, df), (a, c)| {
+                        (f + c * (a - q).powi(5), df - 5.0 * c * (a - q).powi(4))
+                    })
+            }
+            _ => (0.0, 0.0),
+        }
+    }
+
+    #[test]
+    fn branch_free_shapes_match_their_pieces_and_the_batch_matches_w_and_grad() {
+        for kind in [
+            KernelKind::CubicSpline,
+            KernelKind::WendlandC2,
+            KernelKind::QuinticSpline,
+        ] {
+            for dim in 1..=3 {
+                // Every piece, the joins and past the support.
+                let qs: Vec<f64> = (0..=4000).map(|k| k as f64 * 1e-3).collect();
+                for &q in &qs {
+                    let (f, df) = kind.shape(q, dim);
+                    let (pf, pdf) = piecewise(kind, q, dim);
+                    assert!(
+                        (f - pf).abs() < 1e-13 && (df - pdf).abs() < 1e-13,
+                        "{} {dim}D q = {q}: ({f}, {df}) against ({pf}, {pdf})",
+                        kind.name()
+                    );
+                }
+                let h = 0.37;
+                let k = FixedKernel::new(kind, dim, h);
+                let r2: Vec<f64> = qs
+                    .iter()
+                    .map(|q| q * h)
+                    .filter(|&r| r < k.radius())
+                    .map(|r| r * r)
+                    .collect();
+                let (mut w, mut f) = (vec![0.0f32; r2.len()], vec![0.0f32; r2.len()]);
+                k.w_and_grad_squared(&r2, &mut w, &mut f);
+                for (t, &r2) in r2.iter().enumerate() {
+                    let (ew, ef) = k.w_and_grad(r2.sqrt());
+                    let ulp = |x: f64| 2.0 * f64::from(f32::EPSILON) * x.abs() + 1e-30;
+                    assert!(
+                        (f64::from(w[t]) - ew).abs() <= ulp(ew)
+                            && (f64::from(f[t]) - ef).abs() <= ulp(ef),
+                        "{} {dim}D r^2 = {r2}: ({}, {}) against ({ew}, {ef})",
+                        kind.name(),
+                        w[t],
+                        f[t]
+                    );
+                }
             }
         }
     }

@@ -116,7 +116,7 @@
 //! Nothing is allocated: every buffer lives in [`Buffers`] and [`Pairs`].
 use rayon::prelude::*;
 
-use crate::core::neighbours::{run_distances, CellList};
+use crate::core::neighbours::CellList;
 use crate::core::parallel::DisjointWrites;
 use crate::core::sph_kernels::FixedKernel;
 
@@ -181,6 +181,51 @@ pub struct Settings {
     pub spectrum: (f64, f64),
     /// The density of the free surface's particles.
     pub surface: SurfaceDensity,
+    /// What the tolerances measure.
+    pub residual: Residual,
+}
+
+/// What the solves' tolerances measure (`method.residual`): the mean over
+/// the fluid of the density solve's `(rho*_i - rho0) / rho0` and of the
+/// divergence solve's `(Drho_i/Dt) / rho0`, counted as follows.
+///
+/// [`Residual::Compression`] counts only compression, `max(e_i, 0)`: the
+/// "average density error" of Bender & Koschier and of SPlisHSPlasH, the
+/// flows' default under a free surface. [`Residual::Absolute`] counts
+/// `|e_i|` of every particle the solve pushes (and of every compressed
+/// one): a particle the projected Jacobi iteration has over-expanded
+/// counts too. The density tolerance then means more, at a price: on the
+/// 3D dam break at 1e4 fluid particles (cubic spline, h/dx = 1.0, the
+/// divergence tolerance 0.173/s that SPlisHSPlasH's 0.1 % is at its time
+/// step) the solves took 2.3 + 1.7 iterations per step with compression
+/// and 5.5 + 1.0 with the absolute residual, for the same front (2D dam
+/// break at a/16: 6.9 % and 6.8 % off Martin & Moyce; 3D at a/8: 1.284 at
+/// t = 0.2 either way). The tank at rest needs the absolute residual
+/// (its default): with compression its pressure was 18.8 % off the
+/// hydrostatic one (2D, H/dx = 20, tolerance 1e-5), the particles short
+/// of density that the solve pushes too hard going uncounted. Without a
+/// free surface `k` has both signs and the residual is absolute.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Residual {
+    /// `max(e_i, 0)`.
+    #[default]
+    Compression,
+    /// `|e_i|` where `k_i > 0` or `e_i > 0`.
+    Absolute,
+}
+
+impl Residual {
+    /// Names in the scene file, in the order of the variants.
+    pub const NAMES: &'static [&'static str] = &["compression", "absolute"];
+
+    /// The variant named `name`.
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "compression" => Some(Residual::Compression),
+            "absolute" => Some(Residual::Absolute),
+            _ => None,
+        }
+    }
 }
 
 /// The iteration of the pressure solves.
@@ -277,6 +322,9 @@ pub struct Physics<const D: usize> {
     pub free_surface: bool,
     /// The density of the particles at the free surface.
     pub surface: SurfaceDensity,
+    /// What the solves' tolerances measure (absolute without a free
+    /// surface).
+    pub residual: Residual,
     /// Fewest neighbours (self included) of a particle in the divergence
     /// solve.
     pub min_neighbours: usize,
@@ -351,6 +399,12 @@ struct RowChunk {
     f: Vec<f32>,
     /// The candidate runs of the current cell.
     runs: Vec<(u32, u32)>,
+    /// The current cell's candidates, gathered from its runs: index and
+    /// position (the first `D` axes), contiguous.
+    cand_j: Vec<u32>,
+    cand_x: [Vec<f64>; 3],
+    /// The current row's squared distances to the candidates.
+    r2: Vec<f64>,
     /// The current row's candidates inside the support (index, squared
     /// distance), compacted branch-free.
     kept_j: Vec<u32>,
@@ -384,13 +438,21 @@ impl Pairs {
     /// to `n_fluid`). Keeps the candidates with `r_ij` inside the support
     /// of `kernel` and stores `W_ij` and the gradient factor `F_ij`
     /// (`grad W_ij = F_ij (x_i - x_j)`); then transposes the fluid-wall
-    /// pairs into the active walls' rows. One parallel pass over the
-    /// candidates (about 4 distances per pair in 3D at reach 2, kept
-    /// without a branch: a quarter pass, and a branch on each mispredicted
-    /// often enough to cost 10 % of the build), one square root and one
-    /// kernel evaluation per pair, written into the task's own chunk of
-    /// rows (12 bytes per pair), and a counting sort of the fluid-wall
-    /// pairs (O(pairs + walls)). No allocation once sized.
+    /// pairs into the active walls' rows. Per cell (cells as wide as the
+    /// support, reach 1), its candidates are gathered once into
+    /// contiguous arrays, trimmed to those within the support of the box
+    /// of the cell's particles ([`gather_near_box`]); per row, one
+    /// vectorised pass of squared distances over them (about 5 per pair
+    /// in 3D), kept without a branch (a branch on each, mispredicted often
+    /// enough, cost 10 % of the build), then one vectorised kernel loop
+    /// ([`FixedKernel::w_and_grad_squared`]: a square root and a division
+    /// per pair) into the task's own chunk of rows (12 bytes per pair),
+    /// and a counting sort of the fluid-wall pairs (O(pairs + walls)). No
+    /// allocation once sized. On the 3D dam break at 1e4 fluid particles
+    /// (2 threads) this build took 2.8 ms for 2.9e5 pairs (cubic spline,
+    /// h/dx = 1.0) and 5.5 ms for 7.1e5 (the defaults), against 9.7-12.3
+    /// and 20.7 ms for the per-row candidate runs at reach 1 and 2 with
+    /// the piecewise kernel it replaced.
     pub fn build<const D: usize>(
         &mut self,
         pos: &[Vec<f64>; D],
@@ -419,6 +481,9 @@ impl Pairs {
                     w: ws,
                     f: fs,
                     runs,
+                    cand_j,
+                    cand_x,
+                    r2,
                     kept_j,
                     kept_r,
                 } = ch;
@@ -427,50 +492,62 @@ impl Pairs {
                 cols.clear();
                 ws.clear();
                 fs.clear();
-                let mut last = usize::MAX;
+                let (mut last, mut n) = (usize::MAX, 0);
                 for i in c * ROW_CHUNK..((c + 1) * ROW_CHUNK).min(nf) {
-                    let p: [f64; D] = std::array::from_fn(|a| pos[a][i]);
                     let cell = fluid.sorted_cell(i);
                     if cell != last {
                         // Consecutive particles mostly share their cell,
-                        // and then their runs.
+                        // and then their candidates: gathered once.
                         runs.clear();
                         fluid.for_each_cell_run(cell, |lo, hi| runs.push((lo as u32, hi as u32)));
                         walls.for_each_cell_run(cell, |lo, hi| {
                             runs.push(((nf + lo) as u32, (nf + hi) as u32))
                         });
-                        let total: usize = runs.iter().map(|&(lo, hi)| (hi - lo) as usize).sum();
-                        if kept_j.len() < total {
-                            kept_j.resize(total, 0);
-                            kept_r.resize(total, 0.0);
+                        n = runs.iter().map(|&(lo, hi)| (hi - lo) as usize).sum();
+                        if cand_j.len() < n {
+                            cand_j.resize(n, 0);
+                            cand_x[..D].iter_mut().for_each(|x| x.resize(n, 0.0));
+                            r2.resize(n, 0.0);
+                            kept_j.resize(n, 0);
+                            kept_r.resize(n, 0.0);
                         }
+                        n = if fast {
+                            gather_near_box(i, cell, (fluid, nf), pos, runs, rr, cand_j, cand_x)
+                        } else {
+                            gather(pos, runs, cand_j, cand_x)
+                        };
                         last = cell;
                     }
-                    let mut k = 0;
-                    for &(lo, hi) in runs.iter() {
-                        let (lo, hi) = (lo as usize, hi as usize);
-                        if fast {
-                            run_distances(&p, pos, lo, hi, |j, r| {
-                                kept_j[k] = j as u32;
-                                kept_r[k] = r;
-                                k += usize::from(r < rr && j != i);
-                            });
-                        } else {
-                            for (j, _) in pos[0].iter().enumerate().take(hi).skip(lo) {
-                                let q: [f64; D] = std::array::from_fn(|a| pos[a][j]);
-                                let r: f64 = fluid.delta(&p, &q).iter().map(|x| x * x).sum();
-                                kept_j[k] = j as u32;
-                                kept_r[k] = r;
-                                k += usize::from(r < rr && j != i);
+                    let p: [f64; D] = std::array::from_fn(|a| pos[a][i]);
+                    let r2 = &mut r2[..n];
+                    if fast {
+                        // One vectorised loop per axis over the
+                        // contiguous candidates.
+                        for (r, &q) in r2.iter_mut().zip(&cand_x[0][..n]) {
+                            *r = (p[0] - q) * (p[0] - q);
+                        }
+                        for a in 1..D {
+                            for (r, &q) in r2.iter_mut().zip(&cand_x[a][..n]) {
+                                *r += (p[a] - q) * (p[a] - q);
                             }
                         }
+                    } else {
+                        for (t, r) in r2.iter_mut().enumerate() {
+                            let q: [f64; D] = std::array::from_fn(|a| cand_x[a][t]);
+                            *r = fluid.delta(&p, &q).iter().map(|x| x * x).sum();
+                        }
                     }
+                    let mut k = 0;
+                    for (&j, &r) in cand_j[..n].iter().zip(r2.iter()) {
+                        kept_j[k] = j;
+                        kept_r[k] = r;
+                        k += usize::from(r < rr && j as usize != i);
+                    }
+                    let at = cols.len();
                     cols.extend_from_slice(&kept_j[..k]);
-                    for &r in &kept_r[..k] {
-                        let (w, f) = kernel.w_and_grad(r.sqrt());
-                        ws.push(w as f32);
-                        fs.push(f as f32);
-                    }
+                    ws.resize(at + k, 0.0);
+                    fs.resize(at + k, 0.0);
+                    kernel.w_and_grad_squared(&kept_r[..k], &mut ws[at..], &mut fs[at..]);
                     start.push(cols.len() as u32);
                 }
             });
@@ -621,6 +698,75 @@ impl WallRowsOut {
             *self.1.add(k) = w;
         }
     }
+}
+
+/// The candidates of `runs` into `cand_j` and `cand_x` (sized for them),
+/// contiguous; returns their number. O(candidates).
+fn gather<const D: usize>(
+    pos: &[Vec<f64>; D],
+    runs: &[(u32, u32)],
+    cand_j: &mut [u32],
+    cand_x: &mut [Vec<f64>; 3],
+) -> usize {
+    let mut k = 0;
+    for &(lo, hi) in runs {
+        let (lo, hi) = (lo as usize, hi as usize);
+        let to = k..k + (hi - lo);
+        for (t, j) in cand_j[to.clone()].iter_mut().zip(lo as u32..) {
+            *t = j;
+        }
+        for a in 0..D {
+            cand_x[a][to.clone()].copy_from_slice(&pos[a][lo..hi]);
+        }
+        k = to.end;
+    }
+    k
+}
+
+/// As [`gather`], keeping only the candidates closer than `sqrt(rr)` to
+/// the bounding box of the fluid particles of `cell` (those from `i` on
+/// while their cell is `cell`, in `fluid`'s order): no other can be a
+/// neighbour of any of them. With cells as wide as the support this keeps
+/// about 0.76 of the 27 cells' candidates in 3D (the box swept by the
+/// support's ball), so each of the cell's rows measures fewer distances.
+/// Plain differences (no periodic axis). O(candidates), compacted without
+/// a branch.
+// The candidate index reads every axis of `pos` and is stored itself.
+#[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
+fn gather_near_box<const D: usize>(
+    i: usize,
+    cell: usize,
+    (fluid, nf): (&CellList<D>, usize),
+    pos: &[Vec<f64>; D],
+    runs: &[(u32, u32)],
+    rr: f64,
+    cand_j: &mut [u32],
+    cand_x: &mut [Vec<f64>; 3],
+) -> usize {
+    let (mut lo, mut hi) = ([f64::INFINITY; D], [f64::NEG_INFINITY; D]);
+    let mut e = i;
+    while e < nf && fluid.sorted_cell(e) == cell {
+        for a in 0..D {
+            lo[a] = lo[a].min(pos[a][e]);
+            hi[a] = hi[a].max(pos[a][e]);
+        }
+        e += 1;
+    }
+    let mut k = 0;
+    for &(a0, a1) in runs {
+        for j in a0 as usize..a1 as usize {
+            let mut d2 = 0.0;
+            for a in 0..D {
+                let q = pos[a][j];
+                let d = (lo[a] - q).max(q - hi[a]).max(0.0);
+                d2 += d * d;
+                cand_x[a][k] = q;
+            }
+            cand_j[k] = j as u32;
+            k += usize::from(d2 < rr);
+        }
+    }
+    k
 }
 
 /// `v[j]` for a neighbour index `j` of [`Pairs`], without the bounds
@@ -1007,9 +1153,10 @@ impl Target {
 
 /// The residual `e_i` of `vel` into `rate` for the fluid: `rho_i + dt
 /// Drho_i/Dt - rho0` (density) or `Drho_i/Dt` of the interior particles,
-/// 0 elsewhere (divergence); returns the mean over the fluid of `|e_i|`
-/// where `kappa_i > 0` or `e_i > 0` (free surface; everywhere otherwise),
-/// over `rho0`. One sweep over the pairs; the sum in fixed blocks of
+/// 0 elsewhere (divergence); returns the mean over the fluid of
+/// [`Physics::residual`]'s measure of `e_i` (with a free surface
+/// `max(e_i, 0)`, or `|e_i|` where `kappa_i > 0` or `e_i > 0`; `|e_i|`
+/// everywhere otherwise), over `rho0`. One sweep over the pairs; the sum in fixed blocks of
 /// [`SUM_BLOCK`] particles, added in order.
 #[allow(clippy::too_many_arguments)]
 fn residual<const D: usize>(
@@ -1025,6 +1172,7 @@ fn residual<const D: usize>(
     partial: &mut Vec<f64>,
 ) -> f64 {
     let nf = g.nf();
+    let compression = ph.free_surface && ph.residual == Residual::Compression;
     partial.resize(nf.div_ceil(SUM_BLOCK), 0.0);
     rate[..nf]
         .par_chunks_mut(SUM_BLOCK)
@@ -1041,7 +1189,9 @@ fn residual<const D: usize>(
                     Target::Divergence => 0.0,
                 };
                 *r = e;
-                if !ph.free_surface || kappa[i] > 0.0 || e > 0.0 {
+                if compression {
+                    s += e.max(0.0);
+                } else if !ph.free_surface || kappa[i] > 0.0 || e > 0.0 {
                     s += e.abs();
                 }
             }

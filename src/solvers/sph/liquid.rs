@@ -58,6 +58,7 @@ const DFSPH_KEYS: &[&str] = &[
     "max_iterations",
     "max_divergence_iterations",
     "surface_density",
+    "residual",
 ];
 
 /// The pressure method.
@@ -367,6 +368,19 @@ impl<const D: usize> LiquidConfig<D> {
                     }
                     SurfaceDensity::Summation
                 },
+                residual: if free_surface {
+                    let default = if tank { "absolute" } else { "compression" };
+                    let name = m.choice("residual", default, dfsph::Residual::NAMES);
+                    dfsph::Residual::from_name(&name).unwrap_or_default()
+                } else {
+                    if m.has("residual") {
+                        m.error(
+                            "residual",
+                            "used only by presets with a free surface (gravity); without one the residual is absolute",
+                        );
+                    }
+                    dfsph::Residual::Absolute
+                },
             })
         } else {
             Pressure::Wcsph
@@ -617,16 +631,22 @@ impl<const D: usize> Liquid<D> {
             }
         }
         let radius = kernel.radius() * 1.05;
-        // Cells of half the search radius (reach 2: 3.7 candidates per
-        // neighbour in 3D instead of 6.4) while they hold a few particles,
-        // or of the radius where a periodic axis is too short for that.
-        // Below 2.5 spacings the half cells hold about one particle and the
-        // runs' overhead wins: the 3D dam break's build at a radius of 2.1
-        // spacings (cubic spline, h/dx = 1.0) took 5.5 ms at reach 1
-        // against 7.0-8.0 at reach 2 with 1e4 particles (25.5 against 30
-        // at 5e4); at 2.7 (the default) reach 2 is as fast at 1e4 and
-        // faster at 5e4 (43.5 against 49 ms).
-        let reach = if radius >= 2.5 * config.dx { 2 } else { 1 };
+        // wcsph: cells of half the search radius (reach 2: 3.7 candidates
+        // per neighbour in 3D instead of 6.4) while they hold a few
+        // particles (from 2.5 spacings; below, the half cells hold about
+        // one particle and the runs' overhead wins), or of the radius
+        // where a periodic axis is too short for that. dfsph: cells of the
+        // radius, whose ~10-20 particles share the candidates that
+        // [`Pairs::build`] gathers once per cell and trims to the cell's
+        // box. Its build on the 3D dam break (1e4 fluid particles, 2
+        // threads) took 2.8 and 5.5 ms at reach 1 against 5.9 and 7.7 at
+        // reach 2 at radii of 2.1 and 2.7 spacings (15.4 against 27 ms at
+        // 5e4, 2.1 spacings).
+        let reach = if radius >= 2.5 * config.dx && !dfsph {
+            2
+        } else {
+            1
+        };
         let cells = CellList::with_reach(layout.lo, layout.hi, radius, layout.periodic, reach)
             .or_else(|_| CellList::new(layout.lo, layout.hi, radius, layout.periodic))
             .unwrap_or_else(|_| {
@@ -739,6 +759,10 @@ impl<const D: usize> Liquid<D> {
             surface: match self.config.pressure {
                 Pressure::Dfsph(set) => set.surface,
                 Pressure::Wcsph => SurfaceDensity::Summation,
+            },
+            residual: match self.config.pressure {
+                Pressure::Dfsph(set) => set.residual,
+                Pressure::Wcsph => dfsph::Residual::Absolute,
             },
             min_neighbours: self.min_neighbours,
             n_fluid: self.n_fluid,
@@ -2360,8 +2384,39 @@ mod tests {
         // where it stops at its cap of 100 iterations at 8.5e-4.
         assert!(capped.len() <= 1, "capped at frames {capped:?}");
         assert!(worst <= 5e-4, "density solve ended at {worst:.2e}");
-        // Measured 6.8 % (6.7 % before the one-division non-pressure sweep) (8.2 % at h/dx = 1.3). The bound: 8 %.
+        // Measured 6.9 % with the compression residual (6.8 % with the absolute one; 8.2 % at h/dx = 1.3). The bound: 8 %.
         assert!(dev < 0.08, "front deviates by {:.1}%", 100.0 * dev);
+    }
+
+    #[test]
+    fn dfsph_residuals_count_compression_or_every_pushed_particle() {
+        // The same 2D dam break with each residual: the absolute one also
+        // counts the particles the iteration over-expands, so it needs
+        // more iterations for the same tolerance, and the flow is the same.
+        let run = |residual: &str| {
+            let keys = format!("{DFSPH}\nresidual = \"{residual}\"");
+            let sc = scene("sph2d", "dam_break", 1.0 / 16.0, 0.4, &keys);
+            let mut s = Liquid::<2>::new(LiquidConfig::<2>::from_scene(&sc).unwrap());
+            let (it, div, worst) = dfsph_run(&mut s, 0.4, 0.02);
+            (it, div, worst, s.front())
+        };
+        let (c_it, c_div, c_worst, c_front) = run("compression");
+        let (a_it, a_div, a_worst, a_front) = run("absolute");
+        eprintln!(
+            "dam break 2D a/16 to t = 0.4: compression {c_it:.1} + {c_div:.1} iterations, front {c_front:.4}; absolute {a_it:.1} + {a_div:.1}, front {a_front:.4}"
+        );
+        assert!(
+            c_worst <= 5e-4 && a_worst <= 5e-4,
+            "{c_worst:.2e} {a_worst:.2e}"
+        );
+        assert!(
+            c_it + c_div < 0.85 * (a_it + a_div),
+            "compression {c_it:.1} + {c_div:.1}, absolute {a_it:.1} + {a_div:.1}"
+        );
+        assert!(
+            (c_front - a_front).abs() < 0.01 * a_front,
+            "fronts {c_front} and {a_front}"
+        );
     }
 
     #[test]
@@ -2410,7 +2465,12 @@ mod tests {
     fn dfsph_chebyshev_needs_fewer_iterations_than_relaxed_jacobi() {
         use dfsph::Iteration::{Chebyshev, Jacobi};
         let tank = scene("sph2d", "hydrostatic_tank", 0.05, 0.5, DFSPH_TANK);
-        let dam = scene("sph2d", "dam_break", 1.0 / 16.0, 0.4, DFSPH);
+        // The absolute residual counts what Chebyshev's extrapolation
+        // overshoots too. Under the compression one (the flows' default)
+        // the relaxed Jacobi iteration, which undershoots, stopped at its
+        // minimum of 2 iterations per step against Chebyshev's 3.5.
+        let dam_keys = format!("{DFSPH}\nresidual = \"absolute\"");
+        let dam = scene("sph2d", "dam_break", 1.0 / 16.0, 0.4, &dam_keys);
         let cases = [
             (
                 "2D tank",
@@ -2536,20 +2596,34 @@ mod tests {
         assert!(LiquidConfig::<3>::from_scene(&sc)
             .unwrap_err()
             .names("preset"));
-        for (preset, value, expected) in [
+        for (preset, key, value, expected) in [
             (
                 "dam_break",
+                "surface_density",
                 "\"magic\"",
                 "method.surface_density: unknown value \"magic\"",
             ),
             (
                 "taylor_green",
+                "surface_density",
                 "\"continuity\"",
                 "method.surface_density: used only by presets with a free surface",
             ),
+            (
+                "dam_break",
+                "residual",
+                "\"relative\"",
+                "method.residual: unknown value \"relative\"",
+            ),
+            (
+                "poiseuille",
+                "residual",
+                "\"compression\"",
+                "method.residual: used only by presets with a free surface",
+            ),
         ] {
             let sc = Scene::parse(&format!(
-                "name = \"t\"\nsolver = \"sph2d\"\npreset = \"{preset}\"\n[method]\npressure = \"dfsph\"\nsurface_density = {value}\n[time]\nend = 1"
+                "name = \"t\"\nsolver = \"sph2d\"\npreset = \"{preset}\"\n[method]\npressure = \"dfsph\"\n{key} = {value}\n[time]\nend = 1"
             ))
             .unwrap();
             let e = LiquidConfig::<2>::from_scene(&sc).unwrap_err().to_string();
