@@ -52,23 +52,16 @@
 //! 20 in 3D).
 //!
 //! Stopping: the density solve when the mean residual over the fluid is
-//! below `density_tolerance * rho0` (at least two iterations), the
-//! divergence solve when the mean `|Drho/Dt| / rho0` over the fluid is
-//! below `divergence_tolerance`, a rate in 1/s (at least one iteration;
-//! the default 0.1/s is 0.1 % of density per step at dt = 0.01, the
-//! per-step tolerance of Bender & Koschier); both stop at their caps.
-//! Counting only the positive density errors, as SPlisHSPlasH does,
-//! stops the density solve much sooner. On the 3D dam break at 5e4 and
-//! 1e5 particles it took 3.0 and 2.5 iterations a step instead of 14.0
-//! and 13.2, but 3.8 and 7.2 divergence iterations instead of 1.0. The
-//! 3D tank was then 3.7 % off its hydrostatic pressure at t = 0.25
-//! (bound 1.5 %), so the residual counts `|e|` on the active set. Tried
-//! again with the tank's continuity surface density: over the first 30
-//! steps at 5e4 particles 2.4 + 4.4 iterations instead of 6.4 + 3.1 (1.2x
-//! the throughput, 1.0x over the first 40 at 1e4), but the 2D tank at
-//! the density tolerance 1e-5 was 18.8 % off its hydrostatic pressure and
-//! moved at 1e-1 sqrt(g H), the 3D tank 8.5-9.7 % off: particles short of
-//! density that the solve pushes too hard go uncounted.
+//! below `density_tolerance` (relative to `rho0`, at least two
+//! iterations), the divergence solve when the mean `(Drho/Dt) / rho0`
+//! over the fluid is below `divergence_tolerance`, a rate in 1/s, or by
+//! default below 0.1 % of density per step, `0.001 / dt` (Bender &
+//! Koschier's and SPlisHSPlasH's per-step tolerance; at least one
+//! iteration); both stop at their caps. What the means count is
+//! [`Residual`]: under a free surface only compression by default, as
+//! Bender & Koschier and SPlisHSPlasH count it, or `|e|` of every particle
+//! the solve pushes (the tank at rest needs that). Without a free surface
+//! `|e|` everywhere.
 //!
 //! Walls: the dummy particles of Adami et al. (2012) are static
 //! contributors. They add `m W_ib` to the density and `m grad W_ib . v_i`
@@ -163,14 +156,23 @@ pub fn relaxation(hi: f64) -> f64 {
     2.0 / hi
 }
 
+/// The divergence solve's default tolerance: the mean relative density
+/// change over one step, `dt (Drho/Dt) / rho0`, that it iterates down to
+/// (0.1 %, Bender & Koschier's and SPlisHSPlasH's `maxErrorV`). A fixed
+/// rate of 0.1/s (0.05-0.07 % per step on the 3D dam break) gave the same
+/// fronts (2D dam break at a/16 6.9 % off Martin & Moyce at 0.05, 0.1,
+/// 0.2 and 0.4/s) for more iterations: 2.4 + 5.0 per step against 3.5 +
+/// 1.8 on the 3D dam break at 1e5 fluid particles, the first 20 steps.
+pub const DIVERGENCE_PER_STEP: f64 = 1e-3;
+
 /// Settings of the two solves (`[method]` keys of `dfsph`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Settings {
     /// Mean relative density error the density solve iterates down to.
     pub density_tolerance: f64,
     /// Mean relative density change rate (1/s) the divergence solve
-    /// iterates down to.
-    pub divergence_tolerance: f64,
+    /// iterates down to; `None`: [`DIVERGENCE_PER_STEP`] over the step.
+    pub divergence_tolerance: Option<f64>,
     /// Iteration cap of the density solve.
     pub max_iterations: usize,
     /// Iteration cap of the divergence solve.
@@ -1387,7 +1389,8 @@ pub fn solve_divergence<const D: usize>(
     b: &mut Buffers<D>,
     vel: &mut [Vec<f64>; D],
 ) -> (usize, f64) {
-    let stop = (set.divergence_tolerance, 1, set.max_divergence_iterations);
+    let tol = set.divergence_tolerance.unwrap_or(DIVERGENCE_PER_STEP / dt);
+    let stop = (tol, 1, set.max_divergence_iterations);
     solve(g, ph, set, rho, dt, Target::Divergence, stop, b, vel)
 }
 

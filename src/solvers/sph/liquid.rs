@@ -80,21 +80,16 @@ const GAMMA: f64 = 7.0;
 /// pressure (H/dx = 20) was 0.96 % off at 0.75, 1.32 % at 0.6 and 1.69 %
 /// at 0.4, with 42, 190 and 116 density iterations per step.
 const PRESSURE_COURANT: f64 = 0.75;
-/// Default `method.divergence_tolerance` of `dfsph`: the mean relative
-/// density change rate `(Drho/Dt) / rho0` the divergence-free solve
-/// iterates down to, in 1/s.
-pub const DIVERGENCE_TOLERANCE: f64 = 0.1;
 /// The `hydrostatic_tank` preset's default `method.density_tolerance`
 /// under `dfsph` (the general default is 5e-4, 0.05 %): the density
 /// solve's slack, different from step to step, pumps a column at rest.
 /// The 2D tank at H/dx = 20 (the preset's other defaults) moved at 1.9e-2
 /// sqrt(g H) at t = 2 with its pressure 3.7 % off (worst frame of t =
-/// 0.5-2) at 5e-4, 5.1e-3 and 2.7 % at 1e-4, and stays below 8.6e-4 from
-/// t = 0.25 to 12 at 1e-5, 0.86 % off (at 1e-6 below 2.5e-4, 0.76 %; at
+/// 0.5-2) at 5e-4, 5.1e-3 and 2.7 % at 1e-4, and stays below 9.5e-4 from
+/// t = 0.25 to 6 at 1e-5, 0.86 % off (at 1e-6 below 2.5e-4, 0.76 %; at
 /// H/dx = 40 the same column needs 1e-6: 2-7e-3 at 1e-5). There the
-/// divergence solve takes its one iteration at the flows' tolerance
-/// [`DIVERGENCE_TOLERANCE`] (0.1/s, 0.03 and 0.01 gave the same run to the
-/// digit); before the tank had its own density tolerance and surface
+/// divergence solve takes its one iteration at 0.1/s, 0.03 and 0.01 alike
+/// (the same run to the digit) and at the default 0.1 % per step; before the tank had its own density tolerance and surface
 /// density (5e-4, summation, h/dx = 1.5) the column breathed on the
 /// divergence solve's slack (11.0 % off at 0.1/s, 1.57 % at 0.01, which
 /// the preset then defaulted to).
@@ -135,7 +130,7 @@ pub fn default_h_ratio(dim: usize) -> f64 {
 /// off at 1.5 and 8 % at 1.4, Poiseuille 0.66 % and 1.0 %. `dfsph`'s tank
 /// needs the stable lattice too: with its other tank defaults at h/dx =
 /// 1.5 the shear of columns grew from t = 2.5 (6e-3 sqrt(g H) at t =
-/// 3.25), at 1.39 it stays below 8.6e-4 to t = 12
+/// 3.25), at 1.39 it stays below 9.5e-4 to t = 6
 /// (`dfsph_hydrostatic_tank_particles_stay_at_rest`).
 pub fn tank_h_ratio(kernel: KernelKind, dim: usize) -> Option<f64> {
     match (kernel, dim) {
@@ -346,11 +341,7 @@ impl<const D: usize> LiquidConfig<D> {
                     if tank { TANK_DENSITY_TOLERANCE } else { 5e-4 },
                     Bound::Within(1e-7, 0.1),
                 ),
-                divergence_tolerance: m.f64(
-                    "divergence_tolerance",
-                    DIVERGENCE_TOLERANCE,
-                    Bound::Within(1e-7, 1e3),
-                ),
+                divergence_tolerance: m.opt_f64("divergence_tolerance", Bound::Within(1e-7, 1e3)),
                 max_iterations: m.usize("max_iterations", 100, 2, 100_000),
                 max_divergence_iterations: m.usize("max_divergence_iterations", 100, 1, 100_000),
                 iteration: dfsph::Iteration::default(),
@@ -1951,10 +1942,13 @@ mod tests {
     /// [`dfsph::dry_walls`]): below 1e-3 sqrt(g H) from t = 0.5 to 6 at
     /// H/dx = 20, and at H/dx = 40 to t = 3 at the density tolerance 1e-6.
     /// Measured, in 1e-3 sqrt(g H) every 0.25 from t = 0.25: at H/dx = 20
-    /// 0.37, 0.63, 0.74, 0.48, 0.49, 0.63, 0.68, 0.84, then 0.70-0.86 to t
-    /// = 6 (and to t = 12), the pressure 0.75 % off at t = 6; at H/dx = 40
-    /// (1e-6) 0.12, 0.17, 0.29, 0.54, 0.29, 0.29, 0.42, 0.30, 0.48, 0.35,
-    /// 0.48, 0.71 (0.70 % off at t = 4), at 1e-5 there 2-7e-3.
+    /// 0.37, 0.63, 0.73, 0.46, 0.44, 0.57, 0.90, 0.74, 0.68, 0.94, then
+    /// 0.70-0.81 to t = 6, the pressure 0.72 % off at t = 6; at H/dx = 40
+    /// (1e-6) 0.12, 0.17, 0.31, 0.50, 0.24, 0.27, 0.32, 0.26, 0.38, 0.36,
+    /// 0.63, 0.61 (0.70 % off at t = 3), at 1e-5 there 2-7e-3. With the
+    /// pairs in the order of the reach-2 cells (the same kernel values,
+    /// summed in another order) H/dx = 20 stayed below 0.86 to t = 12:
+    /// the solve's slack makes the history chaotic at this level.
     ///
     /// Each of the three is needed. With the summation density at the
     /// surface (Bender & Koschier's) the two rows under the surface, whose
@@ -2389,12 +2383,49 @@ mod tests {
     }
 
     #[test]
+    fn dfsph_divergence_tolerance_is_per_step_unless_set() {
+        // The divergence solve stops at 0.1 % of density per step, 0.001 /
+        // dt in 1/s, or at the rate the scene sets.
+        for (keys, fixed) in [("", None), ("\ndivergence_tolerance = 0.02", Some(0.02))] {
+            let sc = scene(
+                "sph2d",
+                "dam_break",
+                1.0 / 16.0,
+                0.2,
+                &format!("{DFSPH}{keys}"),
+            );
+            let mut s = Liquid::<2>::new(LiquidConfig::<2>::from_scene(&sc).unwrap());
+            let (mut above_fixed, mut iterations) = (0, 0);
+            for _ in 0..40 {
+                let dt = s.stable_dt();
+                s.step(dt);
+                let r = s.solve_report();
+                let tol = fixed.unwrap_or(1e-3 / dt);
+                assert!(
+                    r.divergence_error <= tol,
+                    "{keys}: divergence solve ended at {:.3e}/s against {tol:.3e}",
+                    r.divergence_error
+                );
+                above_fixed += usize::from(r.divergence_error > 0.02);
+                iterations += r.divergence_iterations;
+            }
+            eprintln!("dam break 2D{keys}: {iterations} divergence iterations in 40 steps, {above_fixed} ended above 0.02/s");
+            if fixed.is_none() {
+                // The per-step tolerance (0.1-0.2/s here) is the looser.
+                assert!(above_fixed > 0, "every step ended below 0.02/s");
+            }
+        }
+    }
+
+    #[test]
     fn dfsph_residuals_count_compression_or_every_pushed_particle() {
         // The same 2D dam break with each residual: the absolute one also
         // counts the particles the iteration over-expands, so it needs
         // more iterations for the same tolerance, and the flow is the same.
         let run = |residual: &str| {
-            let keys = format!("{DFSPH}\nresidual = \"{residual}\"");
+            // A fixed divergence tolerance: the per-step default leaves the
+            // density solve more to do, which it counts differently.
+            let keys = format!("{DFSPH}\nresidual = \"{residual}\"\ndivergence_tolerance = 0.1");
             let sc = scene("sph2d", "dam_break", 1.0 / 16.0, 0.4, &keys);
             let mut s = Liquid::<2>::new(LiquidConfig::<2>::from_scene(&sc).unwrap());
             let (it, div, worst) = dfsph_run(&mut s, 0.4, 0.02);
