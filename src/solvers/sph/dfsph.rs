@@ -614,7 +614,10 @@ impl Pairs {
         self.wall_start.push(acc);
         self.wall_j.resize(acc as usize, 0);
         self.wall_w.resize(acc as usize, 0.0);
-        let out = WallRowsOut(self.wall_j.as_mut_ptr(), self.wall_w.as_mut_ptr());
+        let (out_j, out_w) = (
+            DisjointWrites::new(&mut self.wall_j),
+            DisjointWrites::new(&mut self.wall_w),
+        );
         if nw > 0 {
             self.counts
                 .par_chunks_mut(nw)
@@ -623,7 +626,10 @@ impl Pairs {
                     for_rows(rows, c, |i, w, b| {
                         // SAFETY: each (chunk, wall) owns the disjoint
                         // range [offsets[b], offsets[b] + its count).
-                        unsafe { out.write(offsets[b] as usize, i as u32, w) };
+                        unsafe {
+                            out_j.write(offsets[b] as usize, i as u32);
+                            out_w.write(offsets[b] as usize, w);
+                        }
                         offsets[b] += 1;
                     })
                 });
@@ -679,26 +685,6 @@ impl Pairs {
     /// Number of active walls (with fluid neighbours).
     pub fn n_active_walls(&self) -> usize {
         self.active.len()
-    }
-}
-
-/// The walls' rows of [`Pairs::transpose_walls`], shared by its threads,
-/// which write disjoint entries.
-#[derive(Clone, Copy)]
-struct WallRowsOut(*mut u32, *mut f32);
-// SAFETY: used only to write disjoint entries from different threads.
-unsafe impl Send for WallRowsOut {}
-unsafe impl Sync for WallRowsOut {}
-
-impl WallRowsOut {
-    /// # Safety
-    /// `k` is in bounds and no other thread writes entry `k`.
-    #[inline]
-    unsafe fn write(self, k: usize, j: u32, w: f32) {
-        unsafe {
-            *self.0.add(k) = j;
-            *self.1.add(k) = w;
-        }
     }
 }
 
