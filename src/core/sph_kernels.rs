@@ -204,6 +204,12 @@ pub enum KernelKind {
 impl KernelKind {
     /// Names as written in scenes.
     pub const NAMES: &'static [&'static str] = &["cubic_spline", "wendland_c2", "quintic_spline"];
+    /// Every kind, in the order of [`KernelKind::NAMES`].
+    pub const ALL: [KernelKind; 3] = [
+        KernelKind::CubicSpline,
+        KernelKind::WendlandC2,
+        KernelKind::QuinticSpline,
+    ];
 
     /// The kind named `name` (one of [`KernelKind::NAMES`]).
     pub fn from_name(name: &str) -> Option<Self> {
@@ -397,11 +403,7 @@ mod tests {
 
     #[test]
     fn kernels_integrate_to_one_in_every_dimension() {
-        for kind in [
-            KernelKind::CubicSpline,
-            KernelKind::WendlandC2,
-            KernelKind::QuinticSpline,
-        ] {
+        for kind in KernelKind::ALL {
             for (dim, n) in [(1, 4000), (2, 400), (3, 80)] {
                 let (m0, _) = moments(kind, dim, n);
                 assert!(
@@ -415,11 +417,7 @@ mod tests {
 
     #[test]
     fn gradients_match_finite_differences_and_dw_dh() {
-        for kind in [
-            KernelKind::CubicSpline,
-            KernelKind::WendlandC2,
-            KernelKind::QuinticSpline,
-        ] {
+        for kind in KernelKind::ALL {
             for dim in 1..=3 {
                 let h = 0.7;
                 let mut worst: f64 = 0.0;
@@ -531,11 +529,7 @@ mod tests {
 
     #[test]
     fn branch_free_shapes_match_their_pieces_and_the_batch_matches_w_and_grad() {
-        for kind in [
-            KernelKind::CubicSpline,
-            KernelKind::WendlandC2,
-            KernelKind::QuinticSpline,
-        ] {
+        for kind in KernelKind::ALL {
             for dim in 1..=3 {
                 // Every piece, the joins and past the support.
                 let qs: Vec<f64> = (0..=4000).map(|k| k as f64 * 1e-3).collect();

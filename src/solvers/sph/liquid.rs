@@ -89,10 +89,11 @@ const PRESSURE_COURANT: f64 = 0.75;
 /// t = 0.25 to 6 at 1e-5, 0.86 % off (at 1e-6 below 2.5e-4, 0.76 %; at
 /// H/dx = 40 the same column needs 1e-6: 2-7e-3 at 1e-5). There the
 /// divergence solve takes its one iteration at 0.1/s, 0.03 and 0.01 alike
-/// (the same run to the digit) and at the default 0.1 % per step; before the tank had its own density tolerance and surface
-/// density (5e-4, summation, h/dx = 1.5) the column breathed on the
-/// divergence solve's slack (11.0 % off at 0.1/s, 1.57 % at 0.01, which
-/// the preset then defaulted to).
+/// (the same run to the digit) and at the default 0.1 % per step; before
+/// the tank had its own density tolerance and surface density (5e-4,
+/// summation, h/dx = 1.5) the column breathed on the divergence solve's
+/// slack (11.0 % off at 0.1/s, 1.57 % at 0.01, which the preset then
+/// defaulted to).
 pub const TANK_DENSITY_TOLERANCE: f64 = 1e-5;
 
 /// Default `method.h_ratio` (smoothing length over spacing): 1.5 in 2D,
@@ -334,6 +335,22 @@ impl<const D: usize> LiquidConfig<D> {
             m.f64("background_pressure", 0.0, Bound::NonNegative)
         };
         let max_density_error = m.f64("max_density_error", 0.1, Bound::Within(1e-4, 1.0));
+        // A dfsph choice that exists only under a free surface: its value
+        // (`defaults` for the tank and for the flows), or None with an
+        // error naming `key` if a preset without one sets it.
+        let free_surface_choice = |key: &str, names: &[&str], defaults: [&str; 2], why: &str| {
+            if free_surface {
+                Some(m.choice(key, defaults[usize::from(!tank)], names))
+            } else {
+                if m.has(key) {
+                    m.error(
+                        key,
+                        format!("used only by presets with a free surface (gravity){why}"),
+                    );
+                }
+                None
+            }
+        };
         let pressure = if dfsph {
             Pressure::Dfsph(Settings {
                 density_tolerance: m.f64(
@@ -346,32 +363,24 @@ impl<const D: usize> LiquidConfig<D> {
                 max_divergence_iterations: m.usize("max_divergence_iterations", 100, 1, 100_000),
                 iteration: dfsph::Iteration::default(),
                 spectrum: dfsph::spectral_bounds::<D>(&FixedKernel::new(kernel, D, h_ratio), 1.0),
-                surface: if free_surface {
-                    let default = if tank { "continuity" } else { "summation" };
-                    let name = m.choice("surface_density", default, SurfaceDensity::NAMES);
-                    SurfaceDensity::from_name(&name).unwrap_or_default()
-                } else {
-                    if m.has("surface_density") {
-                        m.error(
-                            "surface_density",
-                            "used only by presets with a free surface (gravity)",
-                        );
-                    }
-                    SurfaceDensity::Summation
-                },
-                residual: if free_surface {
-                    let default = if tank { "absolute" } else { "compression" };
-                    let name = m.choice("residual", default, dfsph::Residual::NAMES);
-                    dfsph::Residual::from_name(&name).unwrap_or_default()
-                } else {
-                    if m.has("residual") {
-                        m.error(
-                            "residual",
-                            "used only by presets with a free surface (gravity); without one the residual is absolute",
-                        );
-                    }
-                    dfsph::Residual::Absolute
-                },
+                surface: free_surface_choice(
+                    "surface_density",
+                    SurfaceDensity::NAMES,
+                    ["continuity", "summation"],
+                    "",
+                )
+                .map_or(SurfaceDensity::Summation, |n| {
+                    SurfaceDensity::from_name(&n).unwrap_or_default()
+                }),
+                residual: free_surface_choice(
+                    "residual",
+                    dfsph::Residual::NAMES,
+                    ["absolute", "compression"],
+                    "; without one the residual is absolute",
+                )
+                .map_or(dfsph::Residual::Absolute, |n| {
+                    dfsph::Residual::from_name(&n).unwrap_or_default()
+                }),
             })
         } else {
             Pressure::Wcsph
@@ -739,6 +748,10 @@ impl<const D: usize> Liquid<D> {
 
     fn dfsph_physics(&self) -> dfsph::Physics<D> {
         let free_surface = self.config.preset.has_gravity();
+        let (surface, residual) = match self.config.pressure {
+            Pressure::Dfsph(set) => (set.surface, set.residual),
+            Pressure::Wcsph => (SurfaceDensity::Summation, dfsph::Residual::Absolute),
+        };
         dfsph::Physics {
             m: self.mass,
             rho0: self.config.rho0,
@@ -747,14 +760,8 @@ impl<const D: usize> Liquid<D> {
             c_av: self.config.c0,
             g: self.config.gravity(self.t),
             free_surface,
-            surface: match self.config.pressure {
-                Pressure::Dfsph(set) => set.surface,
-                Pressure::Wcsph => SurfaceDensity::Summation,
-            },
-            residual: match self.config.pressure {
-                Pressure::Dfsph(set) => set.residual,
-                Pressure::Wcsph => dfsph::Residual::Absolute,
-            },
+            surface,
+            residual,
             min_neighbours: self.min_neighbours,
             n_fluid: self.n_fluid,
         }
