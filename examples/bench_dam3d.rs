@@ -2,7 +2,8 @@
 //! fluid particles (the count peers report) and of all particles (fluid +
 //! wall), by wall clock and by CPU time of the process (user + system, all
 //! threads), the mean time step and the share of each stage, for `wcsph`
-//! and `dfsph`. Threads: set `RAYON_NUM_THREADS`.
+//! and `dfsph`. Threads: set `RAYON_NUM_THREADS`. Each step runs on a
+//! thread of the pool, as in the solver driver.
 //!
 //! `cargo run --release --example bench_dam3d -- [steps] [method] [spacings] [keys]`
 //! with `method` one of `wcsph`, `dfsph`, `both` (default), `spacings` a
@@ -40,16 +41,14 @@ fn main() {
             let fluid = s.fluid_state().len();
             // Warm up into the flow, then time.
             for _ in 0..3 {
-                let dt = s.stable_dt();
-                s.step(dt);
+                step(&mut s);
             }
             let t0 = s.stage_seconds();
             let (mut iters, mut div) = (0, 0);
             let start = std::time::Instant::now();
             let (cpu0, t_start) = (cpu_seconds(), s.time());
             for _ in 0..steps {
-                let dt = s.stable_dt();
-                s.step(dt);
+                step(&mut s);
                 let r = s.solve_report();
                 iters += r.iterations;
                 div += r.divergence_iterations;
@@ -84,6 +83,16 @@ fn main() {
             );
         }
     }
+}
+
+/// One step at the stable time step, on a thread of rayon's pool, as the
+/// solver driver runs it (each parallel loop then splits across the pool
+/// directly instead of waking it).
+fn step(s: &mut Liquid<3>) {
+    rayon::scope(|_| {
+        let dt = s.stable_dt();
+        s.step(dt);
+    });
 }
 
 /// CPU seconds of this process (user + system, all threads) from

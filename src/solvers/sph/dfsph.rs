@@ -443,18 +443,19 @@ impl Pairs {
     /// pairs into the active walls' rows. Per cell (cells as wide as the
     /// support, reach 1), its candidates are gathered once into
     /// contiguous arrays, trimmed to those within the support of the box
-    /// of the cell's particles ([`gather_near_box`]); per row, one
-    /// vectorised pass of squared distances over them (about 5 per pair
-    /// in 3D), kept without a branch (a branch on each, mispredicted often
-    /// enough, cost 10 % of the build), then one vectorised kernel loop
-    /// ([`FixedKernel::w_and_grad_squared`]: a square root and a division
-    /// per pair) into the task's own chunk of rows (12 bytes per pair),
-    /// and a counting sort of the fluid-wall pairs (O(pairs + walls)). No
-    /// allocation once sized. On the 3D dam break at 1e4 fluid particles
-    /// (2 threads) this build took 2.8 ms for 2.9e5 pairs (cubic spline,
-    /// h/dx = 1.0) and 5.5 ms for 7.1e5 (the defaults), against 9.7-12.3
-    /// and 20.7 ms for the per-row candidate runs at reach 1 and 2 with
-    /// the piecewise kernel it replaced.
+    /// of the cell's particles ([`gather_near_box`]: about 3 candidates
+    /// per pair in 3D); per row and block of 64 candidates, one pass of
+    /// squared distances (5 flops each) that sets a bit per candidate
+    /// inside the support, then a loop over the set bits keeps them (one
+    /// branch per kept pair, none per candidate), then one vectorised
+    /// kernel loop ([`FixedKernel::w_and_grad_squared`]: a square root and
+    /// a division per pair) into the task's own chunk of rows (12 bytes
+    /// per pair), and a counting sort of the fluid-wall pairs (O(pairs +
+    /// walls)). No allocation once sized. On the 3D dam break at 1e4
+    /// fluid particles (2 threads, one run) this build took 2.1 ms for
+    /// 2.9e5 pairs (cubic spline, h/dx = 1.0), against 2.3 ms with the
+    /// distances in a pass of their own and every candidate stored and
+    /// counted without a branch.
     pub fn build<const D: usize>(
         &mut self,
         pos: &[Vec<f64>; D],
@@ -521,29 +522,42 @@ impl Pairs {
                         last = cell;
                     }
                     let p: [f64; D] = std::array::from_fn(|a| pos[a][i]);
-                    let r2 = &mut r2[..n];
-                    if fast {
-                        // One vectorised loop per axis over the
-                        // contiguous candidates.
-                        for (r, &q) in r2.iter_mut().zip(&cand_x[0][..n]) {
-                            *r = (p[0] - q) * (p[0] - q);
-                        }
-                        for a in 1..D {
-                            for (r, &q) in r2.iter_mut().zip(&cand_x[a][..n]) {
-                                *r += (p[a] - q) * (p[a] - q);
+                    // Per block of 64 candidates, one pass of squared
+                    // distances (about 5 flops each) that sets a bit per
+                    // candidate inside the support, then the set bits
+                    // are kept (a branch per block, not per candidate).
+                    let mut k = 0;
+                    for (c, rs) in r2[..n].chunks_mut(64).enumerate() {
+                        let base = 64 * c;
+                        let mut mask = 0u64;
+                        if fast {
+                            let xs: [&[f64]; D] =
+                                std::array::from_fn(|a| &cand_x[a][base..base + rs.len()]);
+                            for (t, r) in rs.iter_mut().enumerate() {
+                                let mut d2 = 0.0;
+                                for (&x, &q) in p.iter().zip(&xs) {
+                                    d2 += (x - q[t]) * (x - q[t]);
+                                }
+                                *r = d2;
+                                mask |= u64::from(d2 < rr) << t;
+                            }
+                        } else {
+                            for (t, r) in rs.iter_mut().enumerate() {
+                                let q: [f64; D] = std::array::from_fn(|a| cand_x[a][base + t]);
+                                *r = fluid.delta(&p, &q).iter().map(|x| x * x).sum();
+                                mask |= u64::from(*r < rr) << t;
                             }
                         }
-                    } else {
-                        for (t, r) in r2.iter_mut().enumerate() {
-                            let q: [f64; D] = std::array::from_fn(|a| cand_x[a][t]);
-                            *r = fluid.delta(&p, &q).iter().map(|x| x * x).sum();
+                        while mask != 0 {
+                            let t = mask.trailing_zeros() as usize;
+                            mask &= mask - 1;
+                            let j = cand_j[base + t];
+                            if j as usize != i {
+                                kept_j[k] = j;
+                                kept_r[k] = rs[t];
+                                k += 1;
+                            }
                         }
-                    }
-                    let mut k = 0;
-                    for (&j, &r) in cand_j[..n].iter().zip(r2.iter()) {
-                        kept_j[k] = j;
-                        kept_r[k] = r;
-                        k += usize::from(r < rr && j as usize != i);
                     }
                     let at = cols.len();
                     cols.extend_from_slice(&kept_j[..k]);
@@ -800,23 +814,17 @@ impl<const D: usize> Geometry<'_, D> {
         let xi = self.point(i);
         let p = self.pairs;
         let (cols, ws, fs) = p.row(i);
-        let rows = cols.iter().zip(ws).zip(fs);
-        if p.periodic {
-            for ((&j, &w), &g) in rows {
-                let j = j as usize;
-                f(j, self.cells.delta(&xi, &self.point(j)), w as f64, g as f64);
-            }
-        } else {
-            // No minimum image: plain differences.
-            for ((&j, &w), &g) in rows {
-                let j = j as usize;
-                f(
-                    j,
-                    std::array::from_fn(|a| xi[a] - at(&self.pos[a], j)),
-                    w as f64,
-                    g as f64,
-                );
-            }
+        let periodic = p.periodic;
+        // One call site of `f` (inlined); the branch on the minimum image
+        // goes the same way for every pair.
+        for ((&j, &w), &g) in cols.iter().zip(ws).zip(fs) {
+            let j = j as usize;
+            let d = if periodic {
+                self.cells.delta(&xi, &self.point(j))
+            } else {
+                std::array::from_fn(|a| xi[a] - at(&self.pos[a], j))
+            };
+            f(j, d, w as f64, g as f64);
         }
     }
 
