@@ -731,8 +731,9 @@ fn gather<const D: usize>(
 /// neighbour of any of them. With cells as wide as the support this keeps
 /// about 0.76 of the 27 cells' candidates in 3D (the box swept by the
 /// support's ball), so each of the cell's rows measures fewer distances.
-/// Plain differences (no periodic axis). O(candidates), compacted without
-/// a branch.
+/// Plain differences (no periodic axis). O(candidates): a bit per
+/// candidate, a branch per kept one (1.5-2 % of a `dfsph` step faster on
+/// the 3D dam break at 1e4 than a branch-free store of every candidate).
 // The candidate index reads every axis of `pos` and is stored itself.
 #[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
 fn gather_near_box<const D: usize>(
@@ -754,18 +755,35 @@ fn gather_near_box<const D: usize>(
         }
         e += 1;
     }
+    // Per run and block of 64, a bit per candidate near the box, then the
+    // set bits copied (a branch per kept candidate, none per candidate).
     let mut k = 0;
     for &(a0, a1) in runs {
-        for j in a0 as usize..a1 as usize {
-            let mut d2 = 0.0;
-            for a in 0..D {
-                let q = pos[a][j];
-                let d = (lo[a] - q).max(q - hi[a]).max(0.0);
-                d2 += d * d;
-                cand_x[a][k] = q;
+        let (a0, a1) = (a0 as usize, a1 as usize);
+        let mut b0 = a0;
+        while b0 < a1 {
+            let b1 = (b0 + 64).min(a1);
+            let xs: [&[f64]; D] = std::array::from_fn(|a| &pos[a][b0..b1]);
+            let mut mask = 0u64;
+            for t in 0..b1 - b0 {
+                let mut d2 = 0.0;
+                for a in 0..D {
+                    let q = xs[a][t];
+                    let d = (lo[a] - q).max(q - hi[a]).max(0.0);
+                    d2 += d * d;
+                }
+                mask |= u64::from(d2 < rr) << t;
             }
-            cand_j[k] = j as u32;
-            k += usize::from(d2 < rr);
+            while mask != 0 {
+                let t = mask.trailing_zeros() as usize;
+                mask &= mask - 1;
+                for a in 0..D {
+                    cand_x[a][k] = xs[a][t];
+                }
+                cand_j[k] = (b0 + t) as u32;
+                k += 1;
+            }
+            b0 = b1;
         }
     }
     k
