@@ -16,6 +16,9 @@
 # keeps SPlisHSPlasH's idle OpenMP threads from spinning.
 set -eu
 TARGET=${CARGO_TARGET_DIR:-target}
+# The salva peer is a project of its own (benches/salva), with its own
+# target folder unless CARGO_TARGET_DIR puts both in one.
+SALVA=${CARGO_TARGET_DIR:-benches/salva/target}/release/salva-dam3d
 VENV=${VENV:-venv-sph}
 STEPS=${STEPS:-10}
 for dx in "$@"; do
@@ -25,5 +28,5 @@ for dx in "$@"; do
     LD_PRELOAD=/lib/x86_64-linux-gnu/libGLdispatch.so.0 OMP_WAIT_POLICY=PASSIVE OMP_NUM_THREADS=2 \
         "$VENV/bin/python" benches/splishsplash_dam3d.py --dx "$dx" --dt "$dt" --steps "$STEPS" 2>&1 |
         grep -E '^(splishsplash|fluid box|Number of boundary particles)'
-    RAYON_NUM_THREADS=2 "$TARGET/release/salva-dam3d" "$dx" "$dt" "$STEPS"
+    RAYON_NUM_THREADS=2 "$SALVA" "$dx" "$dt" "$STEPS"
 done
