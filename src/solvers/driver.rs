@@ -245,3 +245,125 @@ pub fn run(
     }
     Ok(report(Outcome::Completed, steps, frames, solver.time()))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A clock: time advances by each step, at the stable step `dt`; it
+    /// records each step's size and whether it ran on a thread of rayon's
+    /// pool, and fails its check once past `fail_after`.
+    struct Clock {
+        t: f64,
+        dt: f64,
+        fail_after: f64,
+        steps: Vec<(f64, bool)>,
+    }
+
+    impl Solver for Clock {
+        fn time(&self) -> f64 {
+            self.t
+        }
+        fn n_particles(&self) -> usize {
+            1
+        }
+        fn stable_dt(&self) -> f64 {
+            self.dt
+        }
+        fn step(&mut self, dt: f64) {
+            self.steps
+                .push((dt, rayon::current_thread_index().is_some()));
+            self.t += dt;
+        }
+        fn snapshot(&self, _: &[String]) -> Frame {
+            Frame {
+                t: self.t,
+                dim: 1,
+                positions: vec![vec![self.t]],
+                ..Frame::default()
+            }
+        }
+        fn diagnostics(&self) -> Diagnostics {
+            Diagnostics::default()
+        }
+        fn check(&self) -> Result<(), Failure> {
+            if self.t > self.fail_after {
+                return Err(Failure {
+                    check: "clock",
+                    detail: format!("t = {} past {}", self.t, self.fail_after),
+                });
+            }
+            Ok(())
+        }
+    }
+
+    fn run_clock(dt: f64, fail_after: f64) -> (Clock, Report, Vec<(Frame, Diagnostics)>) {
+        let mut clock = Clock {
+            t: 0.0,
+            dt,
+            fail_after,
+            steps: Vec::new(),
+        };
+        let plan = Plan {
+            frame_times: vec![0.0, 1.0, 2.0],
+            dt: None,
+            fields: Vec::new(),
+        };
+        let mut frames = Vec::new();
+        let report = run(
+            &mut clock,
+            &plan,
+            &mut frames,
+            &AtomicBool::new(false),
+            &mut |_| {},
+        )
+        .unwrap();
+        (clock, report, frames)
+    }
+
+    #[test]
+    fn steps_run_on_the_pool_and_land_on_the_frame_times() {
+        // Called from a thread outside the pool (the test's own).
+        assert!(rayon::current_thread_index().is_none());
+        let (clock, report, frames) = run_clock(0.3, f64::INFINITY);
+        assert!(matches!(report.outcome, Outcome::Completed));
+        assert!(clock.steps.iter().all(|&(_, on_pool)| on_pool));
+        // 0.3, 0.3, then 0.2 and 0.2 rather than 0.3 and a sliver of 0.1.
+        let dts: Vec<f64> = clock.steps.iter().map(|s| s.0).collect();
+        let per_frame = [0.3, 0.3, 0.2, 0.2];
+        assert_eq!(dts.len(), 8, "{dts:?}");
+        for (dt, want) in dts.iter().zip(per_frame.iter().cycle()) {
+            assert!((dt - want).abs() < 1e-12, "{dts:?}");
+        }
+        let times: Vec<f64> = frames.iter().map(|(f, _)| f.t).collect();
+        assert_eq!(times.len(), 3);
+        for (t, want) in times.iter().zip([0.0, 1.0, 2.0]) {
+            assert!((t - want).abs() < 1e-12, "{times:?}");
+        }
+    }
+
+    #[test]
+    fn a_failing_check_or_step_inside_the_pool_ends_the_run_as_failed() {
+        let (clock, report, frames) = run_clock(0.3, 0.5);
+        match report.outcome {
+            Outcome::Failed { failure, step, t } => {
+                assert_eq!(failure.check, "clock");
+                assert_eq!(step, 2);
+                assert!((t - 0.6).abs() < 1e-12);
+            }
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(clock.steps.len(), 2);
+        // The first frame and the failing state.
+        assert_eq!(frames.len(), 2);
+        assert!(frames[1].1 .0.iter().any(|(k, _)| k == "failure"));
+        let (clock, report, _) = run_clock(f64::NAN, f64::INFINITY);
+        match report.outcome {
+            Outcome::Failed { failure, step, .. } => {
+                assert_eq!((failure.check, step), ("time_step", 0));
+            }
+            other => panic!("{other:?}"),
+        }
+        assert!(clock.steps.is_empty());
+    }
+}

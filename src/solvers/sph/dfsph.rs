@@ -408,7 +408,7 @@ struct RowChunk {
     /// The current row's squared distances to the candidates.
     r2: Vec<f64>,
     /// The current row's candidates inside the support (index, squared
-    /// distance), compacted branch-free.
+    /// distance).
     kept_j: Vec<u32>,
     kept_r: Vec<f64>,
 }
@@ -525,7 +525,8 @@ impl Pairs {
                     // Per block of 64 candidates, one pass of squared
                     // distances (about 5 flops each) that sets a bit per
                     // candidate inside the support, then the set bits
-                    // are kept (a branch per block, not per candidate).
+                    // are kept (a branch per kept pair, none per
+                    // candidate).
                     let mut k = 0;
                     for (c, rs) in r2[..n].chunks_mut(64).enumerate() {
                         let base = 64 * c;
