@@ -119,7 +119,8 @@ impl KernelShape for QuinticSpline {
     #[inline]
     fn df(q: f64, _dim: usize) -> f64 {
         let p4 = |t: f64| {
-            let t2 = positive(t) * positive(t);
+            let t = positive(t);
+            let t2 = t * t;
             t2 * t2
         };
         -5.0 * p4(3.0 - q) + 30.0 * p4(2.0 - q) - 75.0 * p4(1.0 - q)

@@ -549,9 +549,7 @@ impl Pairs {
                                 mask |= u64::from(*r < rr) << t;
                             }
                         }
-                        while mask != 0 {
-                            let t = mask.trailing_zeros() as usize;
-                            mask &= mask - 1;
+                        for t in set_bits(mask) {
                             let j = cand_j[base + t];
                             if j as usize != i {
                                 kept_j[k] = j;
@@ -775,9 +773,7 @@ fn gather_near_box<const D: usize>(
                 }
                 mask |= u64::from(d2 < rr) << t;
             }
-            while mask != 0 {
-                let t = mask.trailing_zeros() as usize;
-                mask &= mask - 1;
+            for t in set_bits(mask) {
                 for a in 0..D {
                     cand_x[a][k] = xs[a][t];
                 }
@@ -788,6 +784,19 @@ fn gather_near_box<const D: usize>(
         }
     }
     k
+}
+
+/// The indices of the set bits of `mask`, lowest first: the candidates a
+/// block's mask keeps, in their order (O(set bits)).
+#[inline(always)]
+fn set_bits(mut mask: u64) -> impl Iterator<Item = usize> {
+    std::iter::from_fn(move || {
+        (mask != 0).then(|| {
+            let t = mask.trailing_zeros() as usize;
+            mask &= mask - 1;
+            t
+        })
+    })
 }
 
 /// `v[j]` for a neighbour index `j` of [`Pairs`], without the bounds
@@ -1171,8 +1180,8 @@ impl Target {
 /// 0 elsewhere (divergence); returns the mean over the fluid of
 /// [`Physics::residual`]'s measure of `e_i` (with a free surface
 /// `max(e_i, 0)`, or `|e_i|` where `kappa_i > 0` or `e_i > 0`; `|e_i|`
-/// everywhere otherwise), over `rho0`. One sweep over the pairs; the sum in fixed blocks of
-/// [`SUM_BLOCK`] particles, added in order.
+/// everywhere otherwise), over `rho0`. One sweep over the pairs; the sum
+/// in fixed blocks of [`SUM_BLOCK`] particles, added in order.
 #[allow(clippy::too_many_arguments)]
 fn residual<const D: usize>(
     g: &Geometry<D>,
