@@ -282,6 +282,30 @@ impl KernelKind {
     }
 }
 
+/// Evaluates `$body` with the type `$s` naming the [`KernelShape`] of the
+/// run-time [`KernelKind`] `$kind`: one `match` outside a loop over pairs
+/// whose body calls [`FixedKernel::w_and_grad_of::<$s>`], instead of one
+/// per pair.
+macro_rules! with_shape {
+    ($kind:expr, $s:ident => $body:expr) => {
+        match $kind {
+            $crate::core::sph_kernels::KernelKind::CubicSpline => {
+                type $s = $crate::core::sph_kernels::CubicSpline;
+                $body
+            }
+            $crate::core::sph_kernels::KernelKind::WendlandC2 => {
+                type $s = $crate::core::sph_kernels::WendlandC2;
+                $body
+            }
+            $crate::core::sph_kernels::KernelKind::QuinticSpline => {
+                type $s = $crate::core::sph_kernels::QuinticSpline;
+                $body
+            }
+        }
+    };
+}
+pub(crate) use with_shape;
+
 /// A run-time kernel with cached normalisation for a fixed `h` and dimension.
 #[derive(Debug, Clone, Copy)]
 pub struct FixedKernel {
@@ -343,6 +367,26 @@ impl FixedKernel {
         (self.norm * f, g)
     }
 
+    /// [`FixedKernel::w_and_grad`] from the squared distance `r2`, for the
+    /// shape `S`, which must be this kernel's [`Self::kind`]: a caller
+    /// matches on the kind once, outside its loop over pairs, and calls
+    /// this inside it, inlined (no `match` per pair). The same values as
+    /// [`FixedKernel::w_and_grad`] of `sqrt(r2)`, bit for bit: a square
+    /// root and a division; zero outside the support.
+    #[inline(always)]
+    pub fn w_and_grad_of<S: KernelShape>(&self, r2: f64) -> (f64, f64) {
+        debug_assert!(S::SUPPORT == self.kind.support());
+        let r = r2.sqrt();
+        let q = r * self.inv_h;
+        let (f, df) = (S::f(q, self.dim), S::df(q, self.dim));
+        let g = if r > 1e-12 * self.h {
+            self.norm * self.inv_h * df / r
+        } else {
+            0.0
+        };
+        (self.norm * f, g)
+    }
+
     /// [`FixedKernel::w_and_grad`] of every squared distance in `r2` (each
     /// inside the support), rounded to single precision into `w` and `f`
     /// (as long as `r2`): one loop per shape, monomorphised, without a
@@ -361,11 +405,7 @@ impl FixedKernel {
             }
         }
         debug_assert!(w.len() == r2.len() && f.len() == r2.len());
-        match self.kind {
-            KernelKind::CubicSpline => each::<CubicSpline>(self, r2, w, f),
-            KernelKind::WendlandC2 => each::<WendlandC2>(self, r2, w, f),
-            KernelKind::QuinticSpline => each::<QuinticSpline>(self, r2, w, f),
-        }
+        with_shape!(self.kind, S => each::<S>(self, r2, w, f))
     }
 }
 
@@ -412,6 +452,30 @@ mod tests {
                     "{} in {dim}D integrates to {m0:.6}",
                     kind.name()
                 );
+            }
+        }
+    }
+
+    #[test]
+    fn shape_monomorphised_values_are_the_dispatched_ones_bit_for_bit() {
+        fn check<S: KernelShape>(k: &FixedKernel) {
+            let radius = k.radius();
+            // Inside, on and outside the support, and r = 0.
+            for t in 0..=130 {
+                let r2 = (radius * t as f64 / 120.0).powi(2);
+                let (w, f) = k.w_and_grad_of::<S>(r2);
+                let (w_dispatch, f_dispatch) = k.w_and_grad(r2.sqrt());
+                assert_eq!(w.to_bits(), w_dispatch.to_bits(), "W at r^2 = {r2}");
+                assert_eq!(f.to_bits(), f_dispatch.to_bits(), "F at r^2 = {r2}");
+                if t == 0 || t > 120 {
+                    assert_eq!(f, 0.0);
+                }
+            }
+        }
+        for dim in 1..=3 {
+            for kind in KernelKind::ALL {
+                let k = FixedKernel::new(kind, dim, 0.37);
+                with_shape!(kind, S => check::<S>(&k));
             }
         }
     }

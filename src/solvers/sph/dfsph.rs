@@ -78,7 +78,7 @@
 //! no pressure gradient along the wall, so the column slid down the side
 //! walls, and its local term let an odd-even pressure mode grow along
 //! them. The no-slip velocity of the viscous term is Adami's
-//! ([`wall_velocity`], as [`super::adami2012_walls::no_slip_velocity`]).
+//! ([`wall_velocity`], as [`super::adami2012_walls::extrapolate`]).
 //!
 //! Free surface: a particle there has a summation density short of
 //! `rho0`; [`SurfaceDensity`] chooses whether it keeps that

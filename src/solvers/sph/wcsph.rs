@@ -56,11 +56,20 @@
 //! different depth under gravity.
 //!
 //! Cost: one sweep over the neighbour pairs per rate evaluation (about 30
-//! flops per pair), one more per step for shifting.
+//! flops, a square root and a division per pair), one more per step for
+//! shifting. Both sweeps (and the walls' in [`super::adami2012_walls`])
+//! are monomorphised on the kernel shape (`with_shape`), so the kernel
+//! inlines into the loop instead of a `match` per pair: on the 3D dam break
+//! at 1e4 fluid particles (2 threads, six alternating runs) 4.5-6 % more
+//! fluid particle-steps per second. A branch-free version of the rates
+//! (the artificial viscosity for every pair, the densities' divisions per
+//! particle) was 2 % slower than this one: the approaching pairs' branch
+//! and the skip of the pairs outside the support cost less than the
+//! divisions they avoid.
 use rayon::prelude::*;
 
 use crate::core::neighbours::{CellList, NeighbourList};
-use crate::core::sph_kernels::FixedKernel;
+use crate::core::sph_kernels::{with_shape, FixedKernel, KernelShape};
 
 /// Constants of the rates.
 #[derive(Debug, Clone, Copy)]
@@ -137,6 +146,16 @@ pub fn rates<const D: usize>(
     acc: &mut [[f64; D]],
     drho: &mut [f64],
 ) -> f64 {
+    with_shape!(s.kernel.kind(), S => rates_with::<S, D>(s, ph, acc, drho))
+}
+
+/// [`rates`] for the kernel shape `S` (the kernel inlined into the loop).
+fn rates_with<S: KernelShape, const D: usize>(
+    s: &State<D>,
+    ph: &Physics<D>,
+    acc: &mut [[f64; D]],
+    drho: &mut [f64],
+) -> f64 {
     let h = s.kernel.h();
     let eps = 0.01 * h * h;
     let point = |i: usize| -> [f64; D] { std::array::from_fn(|a| s.pos[a][i]) };
@@ -161,8 +180,7 @@ pub fn rates<const D: usize>(
                 let j = j as usize;
                 let dx = s.cells.delta(&xi, &point(j));
                 let r2: f64 = dx.iter().map(|x| x * x).sum();
-                let r = r2.sqrt();
-                let (_, f) = s.kernel.w_and_grad(r);
+                let (_, f) = s.kernel.w_and_grad_of::<S>(r2);
                 if f == 0.0 {
                     continue;
                 }
@@ -231,6 +249,20 @@ pub fn shifting<const D: usize>(
     dv: &mut [[f64; D]],
     drho: &mut [f64],
 ) {
+    let args = (coeff, dt, dx_lattice);
+    with_shape!(s.kernel.kind(), S => shifting_with::<S, D>(s, ph, args, dr, dv, drho))
+}
+
+/// [`shifting`] for the kernel shape `S` (the kernel inlined into the
+/// loop).
+fn shifting_with<S: KernelShape, const D: usize>(
+    s: &State<D>,
+    ph: &Physics<D>,
+    (coeff, dt, dx_lattice): (f64, f64, f64),
+    dr: &mut [[f64; D]],
+    dv: &mut [[f64; D]],
+    drho: &mut [f64],
+) {
     let h = s.kernel.h();
     let w_dx = s.kernel.w(dx_lattice);
     let point = |i: usize| -> [f64; D] { std::array::from_fn(|a| s.pos[a][i]) };
@@ -259,7 +291,7 @@ pub fn shifting<const D: usize>(
                 let j = j as usize;
                 let d = s.cells.delta(&xi, &point(j));
                 let r2: f64 = d.iter().map(|x| x * x).sum();
-                let (w, f) = s.kernel.w_and_grad(r2.sqrt());
+                let (w, f) = s.kernel.w_and_grad_of::<S>(r2);
                 let vj = ph.m / s.rho[j];
                 let q = w / w_dx;
                 let corr = 1.0 + 0.2 * q * q * q * q;
