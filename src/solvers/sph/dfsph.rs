@@ -99,7 +99,8 @@
 //! about 8 flops per pair), and two sweeps over the fluid's pairs (the
 //! velocity update, about 12 flops per pair, written into a second
 //! velocity buffer; the density rate with the residual and its mean,
-//! about 12), both reading the stored gradient factors of [`Pairs`] (8
+//! about 12, over the fluid pairs only: the walls are at rest, and their
+//! share is `v_i` times a sum kept per step), both reading the stored gradient factors of [`Pairs`] (8
 //! bytes per pair: index and factor) and gathering the neighbours'
 //! positions and `k / rho` or velocities (local after the cell sort). Per
 //! step: the fluid's cell sort and one pass over the candidates that
@@ -362,7 +363,8 @@ impl<const D: usize> Physics<D> {
 /// Layout: the fluid is the first `n_fluid` particles, cell-sorted every
 /// step; the walls follow, cell-sorted once (they are static). Only the
 /// fluid has rows (its fluid and wall neighbours, compressed, in the order
-/// of the candidate runs: fluid cells, then wall cells), stored by chunks
+/// of the candidate runs: fluid cells, then wall cells, with the offset
+/// where each row's wall pairs begin), stored by chunks
 /// of [`ROW_CHUNK`] consecutive rows, each chunk's entries contiguous and
 /// written by the task that finds them (no copy into one array). The
 /// walls' rows (their fluid neighbours, which the wall pressure and the
@@ -395,6 +397,9 @@ pub struct Pairs {
 struct RowChunk {
     /// Offsets of the rows in `j`, `w`, `f` (one more than the rows).
     start: Vec<u32>,
+    /// Per row, the offset where its wall pairs begin (its fluid pairs
+    /// come first).
+    fluid_end: Vec<u32>,
     /// Neighbour index, `W_ij` and `F_ij` of each pair.
     j: Vec<u32>,
     w: Vec<f32>,
@@ -419,6 +424,13 @@ impl RowChunk {
     fn row(&self, o: usize) -> (&[u32], &[f32], &[f32]) {
         let (lo, hi) = (self.start[o] as usize, self.start[o + 1] as usize);
         (&self.j[lo..hi], &self.w[lo..hi], &self.f[lo..hi])
+    }
+
+    /// Neighbour indices and `F` of row `o`'s fluid pairs.
+    #[inline]
+    fn fluid_row(&self, o: usize) -> (&[u32], &[f32]) {
+        let (lo, hi) = (self.start[o] as usize, self.fluid_end[o] as usize);
+        (&self.j[lo..hi], &self.f[lo..hi])
     }
 }
 
@@ -480,6 +492,7 @@ impl Pairs {
             .for_each(|(c, ch)| {
                 let RowChunk {
                     start,
+                    fluid_end,
                     j: cols,
                     w: ws,
                     f: fs,
@@ -492,6 +505,7 @@ impl Pairs {
                 } = ch;
                 start.clear();
                 start.push(0);
+                fluid_end.clear();
                 cols.clear();
                 ws.clear();
                 fs.clear();
@@ -559,6 +573,9 @@ impl Pairs {
                         }
                     }
                     let at = cols.len();
+                    // The candidates' runs are the fluid's, then the walls'.
+                    let fluid = kept_j[..k].partition_point(|&j| (j as usize) < nf);
+                    fluid_end.push((at + fluid) as u32);
                     cols.extend_from_slice(&kept_j[..k]);
                     ws.resize(at + k, 0.0);
                     fs.resize(at + k, 0.0);
@@ -574,6 +591,12 @@ impl Pairs {
     #[inline]
     fn row(&self, i: usize) -> (&[u32], &[f32], &[f32]) {
         self.chunks[i / ROW_CHUNK].row(i % ROW_CHUNK)
+    }
+
+    /// Neighbour indices and `F` of fluid particle `i`'s fluid pairs.
+    #[inline]
+    fn fluid_row(&self, i: usize) -> (&[u32], &[f32]) {
+        self.chunks[i / ROW_CHUNK].fluid_row(i % ROW_CHUNK)
     }
 
     /// The active walls' rows from the fluid-wall pairs: a counting sort
@@ -856,6 +879,25 @@ impl<const D: usize> Geometry<'_, D> {
         }
     }
 
+    /// As [`Self::for_pairs`], for the fluid neighbours only: `f(j, x_i -
+    /// x_j, F_ij)`.
+    #[inline]
+    fn for_fluid_pairs(&self, i: usize, mut f: impl FnMut(usize, [f64; D], f64)) {
+        let xi = self.point(i);
+        let p = self.pairs;
+        let (cols, fs) = p.fluid_row(i);
+        let periodic = p.periodic;
+        for (&j, &g) in cols.iter().zip(fs) {
+            let j = j as usize;
+            let d = if periodic {
+                self.cells.delta(&xi, &self.point(j))
+            } else {
+                std::array::from_fn(|a| xi[a] - at(&self.pos[a], j))
+            };
+            f(j, d, g as f64);
+        }
+    }
+
     /// Calls `f(b, row)` in parallel for every active wall `b`, `row` its
     /// fluid neighbours' indices and kernel values.
     #[inline]
@@ -894,6 +936,10 @@ pub struct Buffers<const D: usize> {
     pub interior: Vec<bool>,
     /// `1 / rho_i` (the walls' `1 / rho0`), set with the densities.
     pub inv_rho: Vec<f64>,
+    /// `sum_b F_ib (x_i - x_b)` over the walls `b` of each fluid particle
+    /// (the walls' share of its density rate, `v_i` times this: they are
+    /// at rest), set with the densities.
+    pub wall_gradient: [Vec<f64>; D],
     /// The continuity density of the last density solve, `rho_i + dt
     /// Drho_i/Dt` ([`SurfaceDensity::Continuity`] only, else empty; kept
     /// between steps).
@@ -939,6 +985,7 @@ impl<const D: usize> Buffers<D> {
             kw: vec![0.0; n],
             interior: vec![false; n],
             inv_rho: vec![0.0; n],
+            wall_gradient: std::array::from_fn(|_| vec![0.0; n]),
             rho_continuity: Vec::new(),
             dry: Vec::new(),
             partial: Vec::new(),
@@ -980,6 +1027,8 @@ pub fn densities_and_factors<const D: usize>(
     // `h |sum_j V_j grad W_ij| > SURFACE_GRADIENT` with `V = m / rho0`.
     let surface = (SURFACE_GRADIENT * ph.rho0 / g.kernel.h()).powi(2);
     let rho_c = &b.rho_continuity;
+    let wall_gradient: [DisjointWrites<f64>; D] =
+        b.wall_gradient.each_mut().map(|v| DisjointWrites::new(v));
     rho[..nf]
         .par_iter_mut()
         .zip(b.factor[..nf].par_iter_mut())
@@ -990,6 +1039,7 @@ pub fn densities_and_factors<const D: usize>(
             let mut grad = [0.0; D];
             let mut sq = 0.0;
             let mut count = 1;
+            let mut gw = [0.0; D];
             g.for_pairs(i, |j, d, w, f| {
                 sum_w += w;
                 // A dry wall's pairs are zeroed ([`Pairs::drop_walls`]).
@@ -1002,8 +1052,16 @@ pub fn densities_and_factors<const D: usize>(
                 }
                 if j < nf {
                     sq += g2;
+                } else {
+                    for k in 0..D {
+                        gw[k] += f * d[k];
+                    }
                 }
             });
+            for (out, v) in wall_gradient.iter().zip(gw) {
+                // SAFETY: entry i of each axis is written by this task only.
+                unsafe { out.write(i, v) };
+            }
             *r = ph.m * sum_w;
             let g2: f64 = grad.iter().map(|x| x * x).sum();
             if continuity && g2 > surface {
@@ -1024,25 +1082,31 @@ pub fn densities_and_factors<const D: usize>(
     b.inv_rho[nf..].fill(1.0 / ph.rho0);
 }
 
-/// `Drho_i/Dt = sum_j m (v_i - v_j) . grad W_ij` (walls at rest) of fluid
-/// particle `i`: about 12 flops per pair.
+/// `Drho_i/Dt = sum_j m (v_i - v_j) . grad W_ij` of fluid particle `i`:
+/// about 12 flops per fluid pair; the walls, at rest, add `m v_i .
+/// Buffers::wall_gradient` (`D` products), without a visit of their pairs
+/// (7-9 % of the pairs on the 3D dam break at 1e4 fluid particles, where
+/// a step took 2-4 % less time, eight and six alternating runs).
 #[inline]
 fn density_rate<const D: usize>(
     g: &Geometry<D>,
     ph: &Physics<D>,
     vel: &[Vec<f64>; D],
+    wall_gradient: &[Vec<f64>; D],
     i: usize,
 ) -> f64 {
     let vi: [f64; D] = std::array::from_fn(|a| vel[a][i]);
     let mut s = 0.0;
-    // The walls' entries of `vel` are their (zero) velocities: no branch.
-    g.for_pairs(i, |j, d, _, f| {
+    g.for_fluid_pairs(i, |j, d, f| {
         let mut dot = 0.0;
         for k in 0..D {
             dot += (vi[k] - at(&vel[k], j)) * d[k];
         }
         s += dot * f;
     });
+    for k in 0..D {
+        s += vi[k] * wall_gradient[k][i];
+    }
     ph.m * s
 }
 
@@ -1180,7 +1244,7 @@ impl Target {
 /// 0 elsewhere (divergence); returns the mean over the fluid of
 /// [`Physics::residual`]'s measure of `e_i` (with a free surface
 /// `max(e_i, 0)`, or `|e_i|` where `kappa_i > 0` or `e_i > 0`; `|e_i|`
-/// everywhere otherwise), over `rho0`. One sweep over the pairs; the sum
+/// everywhere otherwise), over `rho0`. One sweep over the fluid pairs; the sum
 /// in fixed blocks of [`SUM_BLOCK`] particles, added in order.
 #[allow(clippy::too_many_arguments)]
 fn residual<const D: usize>(
@@ -1191,7 +1255,7 @@ fn residual<const D: usize>(
     target: Target,
     kappa: &[f64],
     interior: &[bool],
-    vel: &[Vec<f64>; D],
+    (vel, wall_gradient): (&[Vec<f64>; D], &[Vec<f64>; D]),
     rate: &mut [f64],
     partial: &mut Vec<f64>,
 ) -> f64 {
@@ -1206,7 +1270,7 @@ fn residual<const D: usize>(
             let mut s = 0.0;
             for (o, r) in rates.iter_mut().enumerate() {
                 let i = c * SUM_BLOCK + o;
-                let dr = density_rate(g, ph, vel, i);
+                let dr = density_rate(g, ph, vel, wall_gradient, i);
                 let e = match target {
                     Target::Density => rho[i] + dt * dr - ph.rho0,
                     Target::Divergence if interior[i] => dr,
@@ -1284,7 +1348,7 @@ fn apply_and_measure<const D: usize>(
         target,
         k,
         &b.interior,
-        vel,
+        (vel, &b.wall_gradient),
         &mut b.rate,
         &mut b.partial,
     )
@@ -1438,6 +1502,8 @@ fn solve<const D: usize>(
         }
         debug_assert!(n[nf..] == v[nf..]);
     }
+    // The walls are at rest ([`density_rate`] leaves their pairs out).
+    debug_assert!(vel.iter().all(|v| v[nf..].iter().all(|&x| x == 0.0)));
     let mut k = std::mem::take(target.kappa(b));
     let err = warm_start(g, ph, rho, dt, target, &mut k, b, vel);
     let out = iterate(g, ph, rho, dt, target, stop, err, set, &mut k, b, vel);
