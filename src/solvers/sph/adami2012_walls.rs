@@ -69,6 +69,7 @@ fn extrapolate_with<S: KernelShape, const D: usize>(
     rho_of_p: impl Fn(f64) -> f64 + Sync,
 ) {
     let point = |i: usize| -> [f64; D] { std::array::from_fn(|a| inp.pos[a][i]) };
+    let rr = inp.kernel.radius() * inp.kernel.radius();
     let out: [DisjointWrites<f64>; D] = vw.each_mut().map(|v| DisjointWrites::new(v));
     p_w.par_iter_mut()
         .zip(rho_w.par_iter_mut())
@@ -90,7 +91,12 @@ fn extrapolate_with<S: KernelShape, const D: usize>(
                     continue;
                 }
                 let d = inp.cells.delta(&xi, &point(j));
-                let (w, _) = inp.kernel.w_and_grad_of::<S>(d.iter().map(|x| x * x).sum());
+                let r2: f64 = d.iter().map(|x| x * x).sum();
+                // The lists' skin: such a pair adds nothing.
+                if r2 >= rr {
+                    continue;
+                }
+                let (w, _) = inp.kernel.w_and_grad_of::<S>(r2);
                 let gd: f64 = (0..D).map(|a| inp.g[a] * d[a]).sum();
                 sw += w;
                 sp += w * (inp.p[j] + inp.rho[j] * gd);
