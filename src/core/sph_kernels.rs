@@ -358,7 +358,16 @@ impl FixedKernel {
     /// `(W(r), (dW/dr)/r)`: value and gradient factor, `grad_i W_ij = factor * (x_i - x_j)`.
     #[inline]
     pub fn w_and_grad(&self, r: f64) -> (f64, f64) {
-        let (f, df) = self.kind.shape(r * self.inv_h, self.dim);
+        with_shape!(self.kind, S => self.w_and_grad_at::<S>(r))
+    }
+
+    /// [`FixedKernel::w_and_grad`] at `r` for the shape `S` (this kernel's
+    /// [`Self::kind`]).
+    #[inline(always)]
+    fn w_and_grad_at<S: KernelShape>(&self, r: f64) -> (f64, f64) {
+        debug_assert!(S::SUPPORT == self.kind.support());
+        let q = r * self.inv_h;
+        let (f, df) = (S::f(q, self.dim), S::df(q, self.dim));
         let g = if r > 1e-12 * self.h {
             self.norm * self.inv_h * df / r
         } else {
@@ -375,16 +384,7 @@ impl FixedKernel {
     /// root and a division; zero outside the support.
     #[inline(always)]
     pub fn w_and_grad_of<S: KernelShape>(&self, r2: f64) -> (f64, f64) {
-        debug_assert!(S::SUPPORT == self.kind.support());
-        let r = r2.sqrt();
-        let q = r * self.inv_h;
-        let (f, df) = (S::f(q, self.dim), S::df(q, self.dim));
-        let g = if r > 1e-12 * self.h {
-            self.norm * self.inv_h * df / r
-        } else {
-            0.0
-        };
-        (self.norm * f, g)
+        self.w_and_grad_at::<S>(r2.sqrt())
     }
 
     /// [`FixedKernel::w_and_grad`] of every squared distance in `r2` (each

@@ -100,13 +100,14 @@
 //! velocity update, about 12 flops per pair, written into a second
 //! velocity buffer; the density rate with the residual and its mean,
 //! about 12, over the fluid pairs only: the walls are at rest, and their
-//! share is `v_i` times a sum kept per step), both reading the stored gradient factors of [`Pairs`] (8
-//! bytes per pair: index and factor) and gathering the neighbours'
-//! positions and `k / rho` or velocities (local after the cell sort). Per
-//! step: the fluid's cell sort and one pass over the candidates that
-//! stores the pairs' kernel values and gradient factors (one square root
-//! and one kernel evaluation per pair), the walls' transposition, one
-//! sweep for `rho` and `alpha` and one for the non-pressure forces.
+//! share is `v_i` times a sum kept per step), both reading the stored
+//! gradient factors of [`Pairs`] (8 bytes per pair: index and factor) and
+//! gathering the neighbours' positions and `k / rho` or velocities (local
+//! after the cell sort). Per step: the fluid's cell sort and one pass over
+//! the candidates that stores the pairs' kernel values and gradient
+//! factors (one square root and one kernel evaluation per pair), the
+//! walls' transposition, one sweep for `rho` and `alpha` and one for the
+//! non-pressure forces.
 //! Nothing is allocated: every buffer lives in [`Buffers`] and [`Pairs`].
 use rayon::prelude::*;
 
@@ -870,12 +871,18 @@ impl<const D: usize> Geometry<'_, D> {
         // goes the same way for every pair.
         for ((&j, &w), &g) in cols.iter().zip(ws).zip(fs) {
             let j = j as usize;
-            let d = if periodic {
-                self.cells.delta(&xi, &self.point(j))
-            } else {
-                std::array::from_fn(|a| xi[a] - at(&self.pos[a], j))
-            };
-            f(j, d, w as f64, g as f64);
+            f(j, self.offset(&xi, j, periodic), w as f64, g as f64);
+        }
+    }
+
+    /// `x_i - x_j` from `xi = x_i` (the minimum image where `periodic`):
+    /// three subtractions.
+    #[inline(always)]
+    fn offset(&self, xi: &[f64; D], j: usize, periodic: bool) -> [f64; D] {
+        if periodic {
+            self.cells.delta(xi, &self.point(j))
+        } else {
+            std::array::from_fn(|a| xi[a] - at(&self.pos[a], j))
         }
     }
 
@@ -889,12 +896,7 @@ impl<const D: usize> Geometry<'_, D> {
         let periodic = p.periodic;
         for (&j, &g) in cols.iter().zip(fs) {
             let j = j as usize;
-            let d = if periodic {
-                self.cells.delta(&xi, &self.point(j))
-            } else {
-                std::array::from_fn(|a| xi[a] - at(&self.pos[a], j))
-            };
-            f(j, d, g as f64);
+            f(j, self.offset(&xi, j, periodic), g as f64);
         }
     }
 
