@@ -11,7 +11,11 @@
 # Run:
 #   VENV=venv-sph STEPS=10 sh benches/dam3d_peers.sh 0.0588235 0.0344828
 # (spacings 1/17 and 1/29: about 1e4 and 5e4 fluid particles; 1/37 gives
-# 1e5). Threads: 2 for every code. On Debian the wheel's bundled GL dispatch
+# 1e5). KEYS adds `[method]` keys to ours, `;`-separated (bench_dam3d's
+# fourth argument); the like-for-like comparison with the peers' scenes
+# (SPlisHSPlasH's default kernel and support, no viscosity in either code):
+#   KEYS='h_ratio = 1.0;kernel = "cubic_spline";alpha = 0.0;[params];nu = 0.0'
+# Threads: 2 for every code. On Debian the wheel's bundled GL dispatch
 # library clashes with the system's, hence the preload; OMP_WAIT_POLICY
 # keeps SPlisHSPlasH's idle OpenMP threads from spinning.
 set -eu
@@ -21,8 +25,9 @@ TARGET=${CARGO_TARGET_DIR:-target}
 SALVA=${CARGO_TARGET_DIR:-benches/salva/target}/release/salva-dam3d
 VENV=${VENV:-venv-sph}
 STEPS=${STEPS:-10}
+KEYS=${KEYS:-}
 for dx in "$@"; do
-    out=$(RAYON_NUM_THREADS=2 "$TARGET/release/examples/bench_dam3d" "$STEPS" both "$dx")
+    out=$(RAYON_NUM_THREADS=2 "$TARGET/release/examples/bench_dam3d" "$STEPS" both "$dx" "$KEYS")
     echo "$out"
     dt=$(echo "$out" | sed -n 's/^dfsph .* dt \([0-9.e+-]*\):.*/\1/p')
     LD_PRELOAD=/lib/x86_64-linux-gnu/libGLdispatch.so.0 OMP_WAIT_POLICY=PASSIVE OMP_NUM_THREADS=2 \

@@ -46,6 +46,18 @@ pub fn detected_isa() -> Isa {
     Isa::Baseline
 }
 
+/// The widest instruction set without fused multiply-adds: AVX2 where the
+/// CPU has it (AVX-512 CPUs included), else the baseline. Kernels run with
+/// it give the same results bit for bit on every x86-64 CPU (the vector
+/// code does the baseline's operations in the baseline's order, only more
+/// lanes at a time).
+pub fn unfused_isa() -> Isa {
+    match detected_isa() {
+        Isa::Avx512 | Isa::Avx2 => Isa::Avx2,
+        Isa::Baseline => Isa::Baseline,
+    }
+}
+
 /// A kernel call compiled for each instruction set by [`run_with`]: the
 /// arguments are the fields of the implementing type, and `run` calls the
 /// generic kernel with `FUSED` (true only under AVX-512 with FMA). `run`

@@ -392,6 +392,7 @@ impl FixedKernel {
     /// (as long as `r2`): one loop per shape, monomorphised, without a
     /// branch (it vectorises). About 15 flops, a square root and a
     /// division per entry.
+    #[inline]
     pub fn w_and_grad_squared(&self, r2: &[f64], w: &mut [f32], f: &mut [f32]) {
         fn each<S: KernelShape>(k: &FixedKernel, r2: &[f64], w: &mut [f32], f: &mut [f32]) {
             let (inv_h, dim, eps) = (k.inv_h, k.dim, 1e-12 * k.h);

@@ -111,6 +111,7 @@
 //! Nothing is allocated: every buffer lives in [`Buffers`] and [`Pairs`].
 use rayon::prelude::*;
 
+use crate::core::isa::{run_with, unfused_isa, Isa, IsaKernel};
 use crate::core::neighbours::CellList;
 use crate::core::parallel::DisjointWrites;
 use crate::core::sph_kernels::FixedKernel;
@@ -337,6 +338,13 @@ pub struct Physics<const D: usize> {
 }
 
 impl<const D: usize> Physics<D> {
+    /// Whether any viscosity acts (laminar or artificial): otherwise the
+    /// non-pressure acceleration is the body force alone, without a sweep
+    /// over the pairs ([`non_pressure`]) or the walls' no-slip velocities.
+    pub fn viscous(&self) -> bool {
+        self.nu > 0.0 || self.alpha * self.c_av > 0.0
+    }
+
     /// Whether the free surface's particles take the continuity density
     /// ([`SurfaceDensity::Continuity`]; then the dry walls leave the sums).
     pub fn holds_surface(&self) -> bool {
@@ -433,6 +441,13 @@ impl RowChunk {
         let (lo, hi) = (self.start[o] as usize, self.fluid_end[o] as usize);
         (&self.j[lo..hi], &self.f[lo..hi])
     }
+
+    /// Neighbour indices and `W` of row `o`'s wall pairs.
+    #[inline]
+    fn wall_row(&self, o: usize) -> (&[u32], &[f32]) {
+        let (lo, hi) = (self.fluid_end[o] as usize, self.start[o + 1] as usize);
+        (&self.j[lo..hi], &self.w[lo..hi])
+    }
 }
 
 /// Rows per task of [`Pairs::build`]: fixed, so that the pairs do not
@@ -468,9 +483,26 @@ impl Pairs {
     /// fluid particles (2 threads, one run) this build took 2.1 ms for
     /// 2.9e5 pairs (cubic spline, h/dx = 1.0), against 2.3 ms with the
     /// distances in a pass of their own and every candidate stored and
-    /// counted without a branch.
+    /// counted without a branch. The rows' pass is compiled for AVX2
+    /// where the CPU has it ([`unfused_isa`]; the same pairs bit for bit):
+    /// 4.0 ms instead of 4.8-5.1 for that build on one thread.
     pub fn build<const D: usize>(
         &mut self,
+        pos: &[Vec<f64>; D],
+        n_fluid: usize,
+        fluid: &CellList<D>,
+        walls: &CellList<D>,
+        kernel: FixedKernel,
+    ) {
+        self.build_with(unfused_isa(), pos, n_fluid, fluid, walls, kernel);
+    }
+
+    /// [`Pairs::build`] with the rows' pass compiled for `isa` (the same
+    /// pairs bit for bit with every instruction set without fused
+    /// multiply-adds).
+    fn build_with<const D: usize>(
+        &mut self,
+        isa: Isa,
         pos: &[Vec<f64>; D],
         n_fluid: usize,
         fluid: &CellList<D>,
@@ -481,109 +513,23 @@ impl Pairs {
         let np = pos[0].len();
         self.rows = nf;
         self.periodic = fluid.any_periodic();
-        let rr = kernel.radius() * kernel.radius();
         let n_chunks = nf.div_ceil(ROW_CHUNK);
         if self.chunks.len() < n_chunks {
             self.chunks.resize_with(n_chunks, RowChunk::default);
         }
         let fast = !fluid.any_periodic();
+        let input = BuildInput {
+            pos,
+            nf,
+            fluid,
+            walls,
+            kernel,
+            fast,
+        };
         self.chunks[..n_chunks]
             .par_iter_mut()
             .enumerate()
-            .for_each(|(c, ch)| {
-                let RowChunk {
-                    start,
-                    fluid_end,
-                    j: cols,
-                    w: ws,
-                    f: fs,
-                    runs,
-                    cand_j,
-                    cand_x,
-                    r2,
-                    kept_j,
-                    kept_r,
-                } = ch;
-                start.clear();
-                start.push(0);
-                fluid_end.clear();
-                cols.clear();
-                ws.clear();
-                fs.clear();
-                let (mut last, mut n) = (usize::MAX, 0);
-                for i in c * ROW_CHUNK..((c + 1) * ROW_CHUNK).min(nf) {
-                    let cell = fluid.sorted_cell(i);
-                    if cell != last {
-                        // Consecutive particles mostly share their cell,
-                        // and then their candidates: gathered once.
-                        runs.clear();
-                        fluid.for_each_cell_run(cell, |lo, hi| runs.push((lo as u32, hi as u32)));
-                        walls.for_each_cell_run(cell, |lo, hi| {
-                            runs.push(((nf + lo) as u32, (nf + hi) as u32))
-                        });
-                        n = runs.iter().map(|&(lo, hi)| (hi - lo) as usize).sum();
-                        if cand_j.len() < n {
-                            cand_j.resize(n, 0);
-                            cand_x[..D].iter_mut().for_each(|x| x.resize(n, 0.0));
-                            r2.resize(n, 0.0);
-                            kept_j.resize(n, 0);
-                            kept_r.resize(n, 0.0);
-                        }
-                        n = if fast {
-                            gather_near_box(i, cell, (fluid, nf), pos, runs, rr, cand_j, cand_x)
-                        } else {
-                            gather(pos, runs, cand_j, cand_x)
-                        };
-                        last = cell;
-                    }
-                    let p: [f64; D] = std::array::from_fn(|a| pos[a][i]);
-                    // Per block of 64 candidates, one pass of squared
-                    // distances (about 5 flops each) that sets a bit per
-                    // candidate inside the support, then the set bits
-                    // are kept (a branch per kept pair, none per
-                    // candidate).
-                    let mut k = 0;
-                    for (c, rs) in r2[..n].chunks_mut(64).enumerate() {
-                        let base = 64 * c;
-                        let mut mask = 0u64;
-                        if fast {
-                            let xs: [&[f64]; D] =
-                                std::array::from_fn(|a| &cand_x[a][base..base + rs.len()]);
-                            for (t, r) in rs.iter_mut().enumerate() {
-                                let mut d2 = 0.0;
-                                for (&x, &q) in p.iter().zip(&xs) {
-                                    d2 += (x - q[t]) * (x - q[t]);
-                                }
-                                *r = d2;
-                                mask |= u64::from(d2 < rr) << t;
-                            }
-                        } else {
-                            for (t, r) in rs.iter_mut().enumerate() {
-                                let q: [f64; D] = std::array::from_fn(|a| cand_x[a][base + t]);
-                                *r = fluid.delta(&p, &q).iter().map(|x| x * x).sum();
-                                mask |= u64::from(*r < rr) << t;
-                            }
-                        }
-                        for t in set_bits(mask) {
-                            let j = cand_j[base + t];
-                            if j as usize != i {
-                                kept_j[k] = j;
-                                kept_r[k] = rs[t];
-                                k += 1;
-                            }
-                        }
-                    }
-                    let at = cols.len();
-                    // The candidates' runs are the fluid's, then the walls'.
-                    let fluid = kept_j[..k].partition_point(|&j| (j as usize) < nf);
-                    fluid_end.push((at + fluid) as u32);
-                    cols.extend_from_slice(&kept_j[..k]);
-                    ws.resize(at + k, 0.0);
-                    fs.resize(at + k, 0.0);
-                    kernel.w_and_grad_squared(&kept_r[..k], &mut ws[at..], &mut fs[at..]);
-                    start.push(cols.len() as u32);
-                }
-            });
+            .for_each(|(c, ch)| run_with(isa, BuildRows { c, ch, input }));
         self.total = self.chunks[..n_chunks].iter().map(|c| c.j.len()).sum();
         self.transpose_walls(nf, np - nf);
     }
@@ -603,7 +549,8 @@ impl Pairs {
     /// The active walls' rows from the fluid-wall pairs: a counting sort
     /// by wall in [`WALL_CHUNKS`] row chunks (count, prefix over walls and
     /// chunks, scatter), so each wall's row lists its fluid neighbours in
-    /// increasing index. O(pairs + WALL_CHUNKS walls).
+    /// increasing index. Visits only the rows' wall pairs (from
+    /// `fluid_end`): O(wall pairs + WALL_CHUNKS walls).
     fn transpose_walls(&mut self, nf: usize, nw: usize) {
         let chunk = nf.div_ceil(WALL_CHUNKS).max(1);
         self.counts.clear();
@@ -617,11 +564,9 @@ impl Pairs {
             mut f: impl FnMut(usize, f32, usize),
         ) {
             for i in (c * chunk).min(nf)..((c + 1) * chunk).min(nf) {
-                let (cols, ws, _) = chunks[i / ROW_CHUNK].row(i % ROW_CHUNK);
+                let (cols, ws) = chunks[i / ROW_CHUNK].wall_row(i % ROW_CHUNK);
                 for (&j, &w) in cols.iter().zip(ws) {
-                    if j as usize >= nf {
-                        f(i, w, j as usize - nf);
-                    }
+                    f(i, w, j as usize - nf);
                 }
             }
         }
@@ -725,8 +670,133 @@ impl Pairs {
     }
 }
 
+/// One chunk of [`Pairs::build`]'s rows, as an [`IsaKernel`] (compiled
+/// for the unfused vector instruction set, [`unfused_isa`]).
+struct BuildRows<'a, const D: usize> {
+    /// The chunk's index and rows.
+    c: usize,
+    ch: &'a mut RowChunk,
+    input: BuildInput<'a, D>,
+}
+
+/// What every chunk of [`Pairs::build`] reads.
+#[derive(Clone, Copy)]
+struct BuildInput<'a, const D: usize> {
+    pos: &'a [Vec<f64>; D],
+    nf: usize,
+    fluid: &'a CellList<D>,
+    walls: &'a CellList<D>,
+    kernel: FixedKernel,
+    /// No periodic axis (plain differences).
+    fast: bool,
+}
+
+impl<const D: usize> IsaKernel for BuildRows<'_, D> {
+    type Output = ();
+    #[inline(always)]
+    fn run<const FUSED: bool>(self) {
+        let BuildRows { c, ch, input } = self;
+        let (pos, nf, fluid) = (input.pos, input.nf, input.fluid);
+        let (walls, kernel, fast) = (input.walls, input.kernel, input.fast);
+        let rr = kernel.radius() * kernel.radius();
+        let RowChunk {
+            start,
+            fluid_end,
+            j: cols,
+            w: ws,
+            f: fs,
+            runs,
+            cand_j,
+            cand_x,
+            r2,
+            kept_j,
+            kept_r,
+        } = ch;
+        start.clear();
+        start.push(0);
+        fluid_end.clear();
+        cols.clear();
+        ws.clear();
+        fs.clear();
+        let (mut last, mut n) = (usize::MAX, 0);
+        for i in c * ROW_CHUNK..((c + 1) * ROW_CHUNK).min(nf) {
+            let cell = fluid.sorted_cell(i);
+            if cell != last {
+                // Consecutive particles mostly share their cell,
+                // and then their candidates: gathered once.
+                runs.clear();
+                fluid.for_each_cell_run(cell, |lo, hi| runs.push((lo as u32, hi as u32)));
+                walls.for_each_cell_run(cell, |lo, hi| {
+                    runs.push(((nf + lo) as u32, (nf + hi) as u32))
+                });
+                n = runs.iter().map(|&(lo, hi)| (hi - lo) as usize).sum();
+                if cand_j.len() < n {
+                    cand_j.resize(n, 0);
+                    cand_x[..D].iter_mut().for_each(|x| x.resize(n, 0.0));
+                    r2.resize(n, 0.0);
+                    kept_j.resize(n, 0);
+                    kept_r.resize(n, 0.0);
+                }
+                n = if fast {
+                    gather_near_box(i, cell, (fluid, nf), pos, runs, rr, cand_j, cand_x)
+                } else {
+                    gather(pos, runs, cand_j, cand_x)
+                };
+                last = cell;
+            }
+            let p: [f64; D] = std::array::from_fn(|a| pos[a][i]);
+            // Per block of 64 candidates, one pass of squared
+            // distances (about 5 flops each) that sets a bit per
+            // candidate inside the support, then the set bits
+            // are kept (a branch per kept pair, none per
+            // candidate).
+            let mut k = 0;
+            for (c, rs) in r2[..n].chunks_mut(64).enumerate() {
+                let base = 64 * c;
+                let mut mask = 0u64;
+                if fast {
+                    let xs: [&[f64]; D] =
+                        std::array::from_fn(|a| &cand_x[a][base..base + rs.len()]);
+                    for (t, r) in rs.iter_mut().enumerate() {
+                        let mut d2 = 0.0;
+                        for (&x, &q) in p.iter().zip(&xs) {
+                            d2 += (x - q[t]) * (x - q[t]);
+                        }
+                        *r = d2;
+                        mask |= u64::from(d2 < rr) << t;
+                    }
+                } else {
+                    for (t, r) in rs.iter_mut().enumerate() {
+                        let q: [f64; D] = std::array::from_fn(|a| cand_x[a][base + t]);
+                        *r = fluid.delta(&p, &q).iter().map(|x| x * x).sum();
+                        mask |= u64::from(*r < rr) << t;
+                    }
+                }
+                for t in set_bits(mask) {
+                    let j = cand_j[base + t];
+                    if j as usize != i {
+                        kept_j[k] = j;
+                        kept_r[k] = rs[t];
+                        k += 1;
+                    }
+                }
+            }
+            let at = cols.len();
+            // The candidates' runs are the fluid's, then the walls'.
+            let fluid = kept_j[..k].partition_point(|&j| (j as usize) < nf);
+            fluid_end.push((at + fluid) as u32);
+            cols.extend_from_slice(&kept_j[..k]);
+            ws.resize(at + k, 0.0);
+            fs.resize(at + k, 0.0);
+            kernel.w_and_grad_squared(&kept_r[..k], &mut ws[at..], &mut fs[at..]);
+            start.push(cols.len() as u32);
+        }
+    }
+}
+
 /// The candidates of `runs` into `cand_j` and `cand_x` (sized for them),
 /// contiguous; returns their number. O(candidates).
+#[inline(always)]
 fn gather<const D: usize>(
     pos: &[Vec<f64>; D],
     runs: &[(u32, u32)],
@@ -759,6 +829,7 @@ fn gather<const D: usize>(
 /// the 3D dam break at 1e4 than a branch-free store of every candidate).
 // The candidate index reads every axis of `pos` and is stored itself.
 #[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
+#[inline(always)]
 fn gather_near_box<const D: usize>(
     i: usize,
     cell: usize,
@@ -1580,7 +1651,8 @@ pub fn wall_velocity<const D: usize>(g: &Geometry<D>, vel: &[Vec<f64>; D], vw: &
 /// evaluated branch-free (approaching or not is a coin flip per pair): on
 /// the 3D dam break at 1e4 particles the sweep (with the walls' no-slip
 /// velocities) took 3.0-3.2 ms instead of 5.4-5.5 with the branch and
-/// three divisions, 2 threads.
+/// three divisions, 2 threads. Without viscosity ([`Physics::viscous`])
+/// the body force alone, O(fluid).
 pub fn non_pressure<const D: usize>(
     g: &Geometry<D>,
     ph: &Physics<D>,
@@ -1598,6 +1670,11 @@ pub fn non_pressure<const D: usize>(
     // (rho_i + rho_j)).
     let c_av = 2.0 * ph.m * ph.alpha * ph.c_av * h;
     let c_visc = ph.m * ph.nu;
+    if !ph.viscous() {
+        // Inviscid: gravity alone, no sweep (O(fluid)).
+        acc[..nf].par_iter_mut().for_each(|a| *a = ph.g);
+        return ph.g.iter().map(|x| x * x).sum::<f64>().sqrt();
+    }
     acc[..nf]
         .par_iter_mut()
         .enumerate()
@@ -1770,6 +1847,29 @@ mod tests {
     use crate::core::rng::SplitMix64;
     use crate::core::sph_kernels::KernelKind;
 
+    /// The fluid (`0..nf`) and the walls (`nf..`) of `pos` sorted on
+    /// `cells` apart and permuted, as the solver keeps them: their cell
+    /// lists (in adopted order).
+    fn sort_fluid_and_walls<const D: usize>(
+        pos: &mut [Vec<f64>; D],
+        nf: usize,
+        cells: CellList<D>,
+    ) -> (CellList<D>, CellList<D>) {
+        let (mut fluid, mut walls) = (cells.clone(), cells);
+        let mut scratch = Vec::new();
+        fluid.sort_slices(std::array::from_fn(|a| &pos[a][..nf]));
+        for x in pos.iter_mut() {
+            fluid.permute_prefix(x, &mut scratch);
+        }
+        fluid.adopt_order();
+        walls.sort_slices(std::array::from_fn(|a| &pos[a][nf..]));
+        for x in pos.iter_mut() {
+            walls.permute_prefix(&mut x[nf..], &mut scratch);
+        }
+        walls.adopt_order();
+        (fluid, walls)
+    }
+
     /// Builds [`Pairs`] for `nf` fluid and `nw` wall particles in the unit
     /// box (uniform, or with half the fluid in a cluster of radius about
     /// 0.05 about the centre), cell-sorted as the liquid sorts them, and
@@ -1798,19 +1898,8 @@ mod tests {
                 };
             }
         }
-        let mut fluid = CellList::with_reach([0.0; D], [1.0; D], radius, periodic, reach).unwrap();
-        let mut walls = fluid.clone();
-        let mut scratch = Vec::new();
-        fluid.sort_slices(std::array::from_fn(|a| &pos[a][..nf]));
-        for x in pos.iter_mut() {
-            fluid.permute_prefix(x, &mut scratch);
-        }
-        fluid.adopt_order();
-        walls.sort_slices(std::array::from_fn(|a| &pos[a][nf..]));
-        for x in pos.iter_mut() {
-            walls.permute_prefix(&mut x[nf..], &mut scratch);
-        }
-        walls.adopt_order();
+        let cells = CellList::with_reach([0.0; D], [1.0; D], radius, periodic, reach).unwrap();
+        let (fluid, walls) = sort_fluid_and_walls(&mut pos, nf, cells);
         let mut pairs = Pairs::default();
         pairs.build(&pos, nf, &fluid, &walls, kernel);
         let point = |i: usize| -> [f64; D] { std::array::from_fn(|a| pos[a][i]) };
@@ -1886,6 +1975,34 @@ mod tests {
                 want.iter().map(|x| x.1).collect::<Vec<_>>()
             );
         }
+        check_isa_bit_identity(&pairs, (&pos, nf), (&fluid, &walls), kernel);
+    }
+
+    /// The rows `check_pairs` built, built again with the baseline
+    /// instruction set: the same bit for bit (the unfused vector code does
+    /// the baseline's operations in its order).
+    fn check_isa_bit_identity<const D: usize>(
+        pairs: &Pairs,
+        (pos, nf): (&[Vec<f64>; D], usize),
+        (fluid, walls): (&CellList<D>, &CellList<D>),
+        kernel: FixedKernel,
+    ) {
+        let mut base = Pairs::default();
+        base.build_with(Isa::Baseline, pos, nf, fluid, walls, kernel);
+        assert_eq!(base.len(), pairs.len());
+        for i in 0..nf {
+            let (bj, bw, bf) = base.row(i);
+            let (j, w, f) = pairs.row(i);
+            assert_eq!(bj, j, "row {i}");
+            let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(bw), bits(w), "W of row {i}");
+            assert_eq!(bits(bf), bits(f), "F of row {i}");
+            assert_eq!(base.fluid_row(i).0, pairs.fluid_row(i).0, "row {i}");
+        }
+        assert_eq!(base.active, pairs.active);
+        assert_eq!(base.wall_start, pairs.wall_start);
+        assert_eq!(base.wall_j, pairs.wall_j);
+        assert_eq!(base.wall_w, pairs.wall_w);
     }
 
     /// [`Pairs::build`] against brute force (`check_pairs`): uniform and
@@ -1898,6 +2015,78 @@ mod tests {
             check_pairs::<3>([false; 3], 2, clustered);
             check_pairs::<2>([true, false], 2, clustered);
         }
+    }
+
+    /// [`non_pressure`] without viscosity is the body force alone, without
+    /// a sweep, what the sweep gives as the viscosity vanishes (here `nu`
+    /// the smallest normal float: terms below 1e-290): on
+    /// random particles in a box of walls, moving at random.
+    #[test]
+    fn inviscid_non_pressure_is_the_body_force() {
+        let (nf, nw) = (600, 300);
+        let kernel = FixedKernel::new(KernelKind::WendlandC2, 3, 0.06);
+        let mut rng = SplitMix64::new(5);
+        let mut pos: [Vec<f64>; 3] = std::array::from_fn(|_| vec![0.0; nf + nw]);
+        for k in 0..nf + nw {
+            for x in pos.iter_mut() {
+                x[k] = rng.uniform(0.0, 1.0);
+            }
+        }
+        let cells = CellList::new([0.0; 3], [1.0; 3], kernel.radius(), [false; 3]).unwrap();
+        let (fluid, walls) = sort_fluid_and_walls(&mut pos, nf, cells);
+        let mut pairs = Pairs::default();
+        pairs.build(&pos, nf, &fluid, &walls, kernel);
+        let g = Geometry {
+            pos: &pos,
+            pairs: &pairs,
+            cells: &fluid,
+            kernel,
+        };
+        let vel: [Vec<f64>; 3] = std::array::from_fn(|_| {
+            (0..nf + nw)
+                .map(|k| if k < nf { rng.uniform(-1.0, 1.0) } else { 0.0 })
+                .collect()
+        });
+        let vw: [Vec<f64>; 3] = std::array::from_fn(|_| vec![0.0; nf + nw]);
+        let rho = vec![1000.0; nf + nw];
+        let inv_rho = vec![1e-3; nf + nw];
+        let gravity = [0.0, -9.81, 0.0];
+        let mut ph = Physics::<3> {
+            m: 0.2,
+            rho0: 1000.0,
+            nu: 0.0,
+            alpha: 0.0,
+            c_av: 60.0,
+            g: gravity,
+            free_surface: true,
+            surface: SurfaceDensity::default(),
+            residual: Residual::default(),
+            min_neighbours: 1,
+            n_fluid: nf,
+        };
+        assert!(!ph.viscous());
+        let mut fast = vec![[1.0; 3]; nf];
+        let top = non_pressure(&g, &ph, &vel, &vw, (&rho, &inv_rho), &mut fast);
+        assert_eq!(top, 9.81);
+        assert!(fast.iter().all(|a| *a == gravity));
+        ph.nu = f64::MIN_POSITIVE;
+        assert!(ph.viscous());
+        let mut swept = vec![[1.0; 3]; nf];
+        non_pressure(&g, &ph, &vel, &vw, (&rho, &inv_rho), &mut swept);
+        let off = swept
+            .iter()
+            .zip(&fast)
+            .flat_map(|(a, b)| (0..3).map(move |k| (a[k] - b[k]).abs()))
+            .fold(0.0, f64::max);
+        assert!(
+            off < 1e-290,
+            "the sweep's limit is {off} off the body force"
+        );
+        // A viscosity that acts moves every particle with neighbours.
+        ph.nu = 1e-3;
+        non_pressure(&g, &ph, &vel, &vw, (&rho, &inv_rho), &mut swept);
+        let moved = swept.iter().filter(|a| **a != gravity).count();
+        assert!(moved > nf * 9 / 10, "{moved} of {nf} felt the viscosity");
     }
 
     /// The kernel gradients `(j, grad W_ij)` of every particle of a

@@ -793,7 +793,9 @@ impl<const D: usize> Liquid<D> {
             cells: &self.cells,
             kernel: self.kernel,
         };
-        dfsph::wall_velocity(&g, &self.vel, &mut self.vw);
+        if ph.viscous() {
+            dfsph::wall_velocity(&g, &self.vel, &mut self.vw);
+        }
         self.a_max = dfsph::non_pressure(
             &g,
             &ph,
