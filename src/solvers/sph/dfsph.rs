@@ -94,16 +94,21 @@
 //! fluid-wall pairs of the active walls (those with fluid neighbours), so
 //! a wall away from the fluid costs nothing per step or iteration.
 //!
-//! Cost per solver iteration: four parallel passes: the update of `k`
-//! (O(fluid)), one sweep over the active walls' pairs (their pressure,
-//! about 8 flops per pair), and two sweeps over the fluid's pairs (the
-//! velocity update, about 12 flops per pair, written into a second
-//! velocity buffer; the density rate with the residual and its mean,
-//! about 12, over the fluid pairs only: the walls are at rest, and their
+//! Cost per solver iteration: the update of `k` (O(fluid)), one sweep
+//! over the active walls' pairs (their pressure, about 8 flops per pair),
+//! and two half sweeps over the fluid's pairs ([`scatter_sweep`]: each
+//! pair visited once and added to both rows, Newton's third law), each
+//! followed by a pass over the fluid: the velocity update (about 12 flops
+//! per pair, the walls' pairs from the fluid's rows, written into a second
+//! velocity buffer) and the density rate with the residual and its mean
+//! (about 12, over the fluid pairs only: the walls are at rest, and their
 //! share is `v_i` times a sum kept per step), both reading the stored
 //! gradient factors of [`Pairs`] (8 bytes per pair: index and factor) and
 //! gathering the neighbours' positions and `k / rho` or velocities (local
-//! after the cell sort). Per step: the fluid's cell sort and one pass over
+//! after the cell sort). The half sweeps made a step 8 % (SPlisHSPlasH's
+//! support) and 11 % (the default) faster on the 3D dam break at 1e4 (2
+//! threads, medians of eight and six alternating runs) than the full rows
+//! visited from both ends. Per step: the fluid's cell sort and one pass over
 //! the candidates that stores the pairs' kernel values and gradient
 //! factors (one square root and one kernel evaluation per pair), the
 //! walls' transposition, one sweep for `rho` and `alpha` and one for the
@@ -407,8 +412,13 @@ struct RowChunk {
     /// Offsets of the rows in `j`, `w`, `f` (one more than the rows).
     start: Vec<u32>,
     /// Per row, the offset where its wall pairs begin (its fluid pairs
-    /// come first).
+    /// come first, in increasing index).
     fluid_end: Vec<u32>,
+    /// Per row `i`, the offset where its fluid pairs `j > i` begin (the
+    /// upper half that the half sweeps visit, [`scatter_sweep`]).
+    upper: Vec<u32>,
+    /// The largest fluid neighbour index of the chunk's rows (0 if none).
+    max_fluid: u32,
     /// Neighbour index, `W_ij` and `F_ij` of each pair.
     j: Vec<u32>,
     w: Vec<f32>,
@@ -435,18 +445,25 @@ impl RowChunk {
         (&self.j[lo..hi], &self.w[lo..hi], &self.f[lo..hi])
     }
 
-    /// Neighbour indices and `F` of row `o`'s fluid pairs.
-    #[inline]
-    fn fluid_row(&self, o: usize) -> (&[u32], &[f32]) {
-        let (lo, hi) = (self.start[o] as usize, self.fluid_end[o] as usize);
-        (&self.j[lo..hi], &self.f[lo..hi])
-    }
-
     /// Neighbour indices and `W` of row `o`'s wall pairs.
     #[inline]
     fn wall_row(&self, o: usize) -> (&[u32], &[f32]) {
         let (lo, hi) = (self.fluid_end[o] as usize, self.start[o + 1] as usize);
         (&self.j[lo..hi], &self.w[lo..hi])
+    }
+
+    /// Neighbour indices and `F` of row `o`'s upper fluid pairs (`j > i`).
+    #[inline]
+    fn upper_row(&self, o: usize) -> (&[u32], &[f32]) {
+        let (lo, hi) = (self.upper[o] as usize, self.fluid_end[o] as usize);
+        (&self.j[lo..hi], &self.f[lo..hi])
+    }
+
+    /// Neighbour indices and `F` of row `o`'s wall pairs.
+    #[inline]
+    fn wall_pairs(&self, o: usize) -> (&[u32], &[f32]) {
+        let (lo, hi) = (self.fluid_end[o] as usize, self.start[o + 1] as usize);
+        (&self.j[lo..hi], &self.f[lo..hi])
     }
 }
 
@@ -538,12 +555,6 @@ impl Pairs {
     #[inline]
     fn row(&self, i: usize) -> (&[u32], &[f32], &[f32]) {
         self.chunks[i / ROW_CHUNK].row(i % ROW_CHUNK)
-    }
-
-    /// Neighbour indices and `F` of fluid particle `i`'s fluid pairs.
-    #[inline]
-    fn fluid_row(&self, i: usize) -> (&[u32], &[f32]) {
-        self.chunks[i / ROW_CHUNK].fluid_row(i % ROW_CHUNK)
     }
 
     /// The active walls' rows from the fluid-wall pairs: a counting sort
@@ -702,6 +713,8 @@ impl<const D: usize> IsaKernel for BuildRows<'_, D> {
         let RowChunk {
             start,
             fluid_end,
+            upper,
+            max_fluid,
             j: cols,
             w: ws,
             f: fs,
@@ -715,6 +728,8 @@ impl<const D: usize> IsaKernel for BuildRows<'_, D> {
         start.clear();
         start.push(0);
         fluid_end.clear();
+        upper.clear();
+        *max_fluid = 0;
         cols.clear();
         ws.clear();
         fs.clear();
@@ -782,8 +797,19 @@ impl<const D: usize> IsaKernel for BuildRows<'_, D> {
                 }
             }
             let at = cols.len();
-            // The candidates' runs are the fluid's, then the walls'.
+            // The candidates' runs are the fluid's, then the walls', each
+            // in increasing index without a periodic axis (cells in
+            // order); a periodic one's wrapped runs are sorted here.
             let fluid = kept_j[..k].partition_point(|&j| (j as usize) < nf);
+            if !fast {
+                sort_by_index(&mut kept_j[..fluid], &mut kept_r[..fluid]);
+            }
+            debug_assert!(kept_j[..fluid].windows(2).all(|w| w[0] < w[1]));
+            let below = kept_j[..fluid].partition_point(|&j| (j as usize) < i);
+            upper.push((at + below) as u32);
+            if fluid > 0 {
+                *max_fluid = (*max_fluid).max(kept_j[fluid - 1]);
+            }
             fluid_end.push((at + fluid) as u32);
             cols.extend_from_slice(&kept_j[..k]);
             ws.resize(at + k, 0.0);
@@ -894,6 +920,22 @@ fn set_bits(mut mask: u64) -> impl Iterator<Item = usize> {
     })
 }
 
+/// Sorts `j` increasing, `r` along (insertion sort: a row's wrapped runs
+/// are a few sorted pieces; O(n^2) at worst for a row of n).
+fn sort_by_index(j: &mut [u32], r: &mut [f64]) {
+    for a in 1..j.len() {
+        let (ja, ra) = (j[a], r[a]);
+        let mut b = a;
+        while b > 0 && j[b - 1] > ja {
+            j[b] = j[b - 1];
+            r[b] = r[b - 1];
+            b -= 1;
+        }
+        j[b] = ja;
+        r[b] = ra;
+    }
+}
+
 /// `v[j]` for a neighbour index `j` of [`Pairs`], without the bounds
 /// check in the pair sweeps: the pairs hold particle indices only.
 #[inline(always)]
@@ -957,13 +999,19 @@ impl<const D: usize> Geometry<'_, D> {
         }
     }
 
-    /// As [`Self::for_pairs`], for the fluid neighbours only: `f(j, x_i -
-    /// x_j, F_ij)`.
-    #[inline]
-    fn for_fluid_pairs(&self, i: usize, mut f: impl FnMut(usize, [f64; D], f64)) {
+    /// As [`Self::for_pairs`], for the pairs of one part of the row
+    /// (`part`: [`RowChunk::upper_row`] or [`RowChunk::wall_pairs`]):
+    /// `f(j, x_i - x_j, F_ij)`.
+    #[inline(always)]
+    fn for_part(
+        &self,
+        i: usize,
+        part: impl Fn(&RowChunk, usize) -> (&[u32], &[f32]),
+        mut f: impl FnMut(usize, [f64; D], f64),
+    ) {
         let xi = self.point(i);
         let p = self.pairs;
-        let (cols, fs) = p.fluid_row(i);
+        let (cols, fs) = part(&p.chunks[i / ROW_CHUNK], i % ROW_CHUNK);
         let periodic = p.periodic;
         for (&j, &g) in cols.iter().zip(fs) {
             let j = j as usize;
@@ -981,6 +1029,126 @@ impl<const D: usize> Geometry<'_, D> {
             f(b as usize, &p.wall_j[lo..hi], &p.wall_w[lo..hi]);
         });
     }
+}
+
+/// Row ranges of the half sweeps ([`scatter_sweep`]): at most this many
+/// tasks of whole row chunks, fixed, so that the sums do not depend on the
+/// number of threads.
+const SCATTER_TASKS: usize = 8;
+
+/// Scratch of the half sweeps ([`scatter_sweep`]).
+#[derive(Debug, Default)]
+pub struct Scatter {
+    /// Per task, the `K` sums (interleaved) of its rows and of the rows
+    /// past its end that its upper pairs reach.
+    sums: Vec<Vec<f64>>,
+    /// Per task: its first row, its end, and how far past its end its
+    /// upper pairs reach.
+    tasks: Vec<(usize, usize, usize)>,
+}
+
+impl Scatter {
+    /// The `K` sums of fluid particle `i`, complete: those of its own task
+    /// and those of the tasks before it that reach it, in task order.
+    /// O(tasks).
+    #[inline]
+    fn total<const K: usize>(&self, i: usize) -> [f64; K] {
+        let mut s = [0.0; K];
+        for (sums, &(lo, hi, reach)) in self.sums.iter().zip(&self.tasks) {
+            if i < hi + reach {
+                for (k, v) in s.iter_mut().enumerate() {
+                    *v += sums[(i - lo) * K + k];
+                }
+            }
+            if i < hi {
+                break;
+            }
+        }
+        s
+    }
+}
+
+/// A half sweep over the fluid's pairs (Newton's third law): for every
+/// fluid particle `i` the `K` sums `row(i).1 + sum_{j fluid} term(i, j)`,
+/// where `term(j, i) = -term(i, j)` with `NEG` (a pair force), else
+/// `term(i, j)` (a symmetric term such as a density rate), into `sc` (read them
+/// with [`Scatter::total`]). `row(i)` gives the row's context (passed to
+/// `term`, e.g. `v_i`) and its other sums (e.g. over its walls); `term`
+/// gets `j`, `x_i - x_j` and `F_ij`. Each fluid pair is visited once, from
+/// its lower index ([`RowChunk::upper_row`]), and adds to both rows: the
+/// rows are cut into at most [`SCATTER_TASKS`] tasks of whole chunks, each
+/// adding into a buffer of its own that covers its rows and the rows past
+/// its end that its pairs reach (about two layers of cells ahead in the
+/// cell order). No locks, no atomics; the sums' order is fixed. Cost per
+/// fluid pair: one `term` and `2 K` additions, half the visits of a full
+/// sweep.
+fn scatter_sweep<const D: usize, const K: usize, const NEG: bool, R>(
+    g: &Geometry<D>,
+    sc: &mut Scatter,
+    row: impl Fn(usize) -> (R, [f64; K]) + Sync,
+    term: impl Fn(&R, usize, [f64; D], f64) -> [f64; K] + Sync,
+) {
+    let p = g.pairs;
+    let nf = p.rows;
+    let nc = nf.div_ceil(ROW_CHUNK);
+    let per = nc.div_ceil(SCATTER_TASKS).max(1);
+    let rows = per * ROW_CHUNK;
+    let n_tasks = nf.div_ceil(rows);
+    sc.tasks.clear();
+    for t in 0..n_tasks {
+        let hi = ((t + 1) * rows).min(nf);
+        let top = p.chunks[t * per..((t + 1) * per).min(nc)]
+            .iter()
+            .map(|c| c.max_fluid as usize + 1)
+            .max()
+            .unwrap_or(0);
+        sc.tasks.push((t * rows, hi, top.saturating_sub(hi)));
+    }
+    if sc.sums.len() < n_tasks {
+        sc.sums.resize_with(n_tasks, Vec::new);
+    }
+    sc.sums.truncate(n_tasks);
+    // Plain slices in registers: the stores below cannot alias them.
+    let xs: [&[f64]; D] = std::array::from_fn(|a| &g.pos[a][..]);
+    let periodic = p.periodic;
+    sc.sums
+        .par_iter_mut()
+        .zip(sc.tasks.par_iter())
+        .for_each(|(sums, &(lo, hi, reach))| {
+            sums.clear();
+            sums.resize((hi - lo + reach) * K, 0.0);
+            let sums = &mut sums[..];
+            for i in lo..hi {
+                let (ctx, mut a) = row(i);
+                let xi: [f64; D] = std::array::from_fn(|k| xs[k][i]);
+                let (cols, fs) = p.chunks[i / ROW_CHUNK].upper_row(i % ROW_CHUNK);
+                for (&j, &f) in cols.iter().zip(fs) {
+                    let j = j as usize;
+                    let d = if periodic {
+                        g.cells.delta(&xi, &g.point(j))
+                    } else {
+                        std::array::from_fn(|k| xi[k] - at(xs[k], j))
+                    };
+                    let c = term(&ctx, j, d, f as f64);
+                    let o = (j - lo) * K;
+                    debug_assert!(o + K <= sums.len());
+                    for k in 0..K {
+                        a[k] += c[k];
+                        // SAFETY: `j < hi + reach` (the reach is the
+                        // task's largest neighbour index), so in bounds.
+                        let s = unsafe { sums.get_unchecked_mut(o + k) };
+                        if NEG {
+                            *s -= c[k];
+                        } else {
+                            *s += c[k];
+                        }
+                    }
+                }
+                for (k, v) in a.iter().enumerate() {
+                    sums[(i - lo) * K + k] += v;
+                }
+            }
+        });
 }
 
 /// Per-particle buffers of the method, sized once.
@@ -1023,6 +1191,8 @@ pub struct Buffers<const D: usize> {
     /// Partial sums of the residual means, one per block of
     /// [`SUM_BLOCK`] fluid particles.
     partial: Vec<f64>,
+    /// Scratch of the half sweeps.
+    scatter: Scatter,
 }
 
 /// What the solves report.
@@ -1062,6 +1232,7 @@ impl<const D: usize> Buffers<D> {
             rho_continuity: Vec::new(),
             dry: Vec::new(),
             partial: Vec::new(),
+            scatter: Scatter::default(),
         }
     }
 
@@ -1155,34 +1326,6 @@ pub fn densities_and_factors<const D: usize>(
     b.inv_rho[nf..].fill(1.0 / ph.rho0);
 }
 
-/// `Drho_i/Dt = sum_j m (v_i - v_j) . grad W_ij` of fluid particle `i`:
-/// about 12 flops per fluid pair; the walls, at rest, add `m v_i .
-/// Buffers::wall_gradient` (`D` products), without a visit of their pairs
-/// (7-9 % of the pairs on the 3D dam break at 1e4 fluid particles, where
-/// a step took 2-4 % less time, eight and six alternating runs).
-#[inline]
-fn density_rate<const D: usize>(
-    g: &Geometry<D>,
-    ph: &Physics<D>,
-    vel: &[Vec<f64>; D],
-    wall_gradient: &[Vec<f64>; D],
-    i: usize,
-) -> f64 {
-    let vi: [f64; D] = std::array::from_fn(|a| vel[a][i]);
-    let mut s = 0.0;
-    g.for_fluid_pairs(i, |j, d, f| {
-        let mut dot = 0.0;
-        for k in 0..D {
-            dot += (vi[k] - at(&vel[k], j)) * d[k];
-        }
-        s += dot * f;
-    });
-    for k in 0..D {
-        s += vi[k] * wall_gradient[k][i];
-    }
-    ph.m * s
-}
-
 /// Adami's wall pressure in `k` units from the fluid's total `k`:
 /// `k_b = sum_f (k_f + g . (x_b - x_f)) W_bf / sum_f W_bf` (without the
 /// `g` term when `hydrostatic` is false; clamped at 0 with a free
@@ -1250,29 +1393,40 @@ fn extrapolated_k<const D: usize>(
 /// `v_next_i = v_i - dt [sum_j m (kr_i + kr_j) grad W_ij]` for the fluid,
 /// `kr` in `k / rho` units for every particle (the walls' `kw_b / rho0`):
 /// the symmetric pressure force of the fluid's and walls' `k` (totals or
-/// increments). One sweep over the pairs, about 10 flops per pair, then
-/// the velocity buffers are swapped.
+/// increments). One half sweep over the fluid's pairs ([`scatter_sweep`],
+/// about 10 flops per pair), the walls' pairs from the fluid's rows, then
+/// a pass that adds the velocity update; the velocity buffers are swapped.
 fn apply_pressure<const D: usize>(
     g: &Geometry<D>,
     ph: &Physics<D>,
     kr: &[f64],
     dt: f64,
-    vel: &mut [Vec<f64>; D],
-    next: &mut [Vec<f64>; D],
+    (vel, next): (&mut [Vec<f64>; D], &mut [Vec<f64>; D]),
+    sc: &mut Scatter,
 ) {
     let nf = g.nf();
     let c = -dt * ph.m;
-    let out: [DisjointWrites<f64>; D] = next.each_mut().map(|v| DisjointWrites::new(v));
-    let v = &*vel;
-    (0..nf).into_par_iter().for_each(|i| {
+    let walls = |i: usize| {
         let ki = kr[i];
         let mut a = [0.0; D];
-        g.for_pairs(i, |j, d, _, f| {
+        g.for_part(i, RowChunk::wall_pairs, |j, d, f| {
             let s = (ki + at(kr, j)) * f;
             for x in 0..D {
                 a[x] += s * d[x];
             }
         });
+        (ki, a)
+    };
+    // The pair's force on `j` is minus that on `i`.
+    scatter_sweep::<D, D, true, _>(g, sc, walls, move |&ki, j, d, f| {
+        let s = (ki + at(kr, j)) * f;
+        std::array::from_fn(|x| s * d[x])
+    });
+    let sc = &*sc;
+    let out: [DisjointWrites<f64>; D] = next.each_mut().map(|v| DisjointWrites::new(v));
+    let v = &*vel;
+    (0..nf).into_par_iter().for_each(|i| {
+        let a = sc.total::<D>(i);
         for x in 0..D {
             // SAFETY: entry i of each axis is written by this task only.
             unsafe { out[x].write(i, v[x][i] + c * a[x]) };
@@ -1317,8 +1471,14 @@ impl Target {
 /// 0 elsewhere (divergence); returns the mean over the fluid of
 /// [`Physics::residual`]'s measure of `e_i` (with a free surface
 /// `max(e_i, 0)`, or `|e_i|` where `kappa_i > 0` or `e_i > 0`; `|e_i|`
-/// everywhere otherwise), over `rho0`. One sweep over the fluid pairs; the sum
-/// in fixed blocks of [`SUM_BLOCK`] particles, added in order.
+/// everywhere otherwise), over `rho0`. `Drho_i/Dt = sum_j m (v_i - v_j)
+/// . grad W_ij`: one half sweep over the fluid's pairs ([`scatter_sweep`],
+/// about 12 flops per pair); the walls, at rest, add `m v_i .
+/// Buffers::wall_gradient` (`D` products) without a visit of their pairs
+/// (7-9 % of the pairs on the 3D dam break at 1e4 fluid particles, where
+/// a step took 2-4 % less time, eight and six alternating runs); then a
+/// pass for `e_i` and the sum, in fixed blocks of [`SUM_BLOCK`] particles
+/// added in order.
 #[allow(clippy::too_many_arguments)]
 fn residual<const D: usize>(
     g: &Geometry<D>,
@@ -1329,11 +1489,26 @@ fn residual<const D: usize>(
     kappa: &[f64],
     interior: &[bool],
     (vel, wall_gradient): (&[Vec<f64>; D], &[Vec<f64>; D]),
-    rate: &mut [f64],
-    partial: &mut Vec<f64>,
+    (rate, partial): (&mut [f64], &mut Vec<f64>),
+    sc: &mut Scatter,
 ) -> f64 {
     let nf = g.nf();
     let compression = ph.free_surface && ph.residual == Residual::Compression;
+    let walls = |i: usize| {
+        let vi: [f64; D] = std::array::from_fn(|a| vel[a][i]);
+        let w = (0..D).map(|k| vi[k] * wall_gradient[k][i]).sum();
+        (vi, [w])
+    };
+    // Symmetric: the pair adds the same to both rates.
+    let vs: [&[f64]; D] = std::array::from_fn(|k| &vel[k][..]);
+    scatter_sweep::<D, 1, false, _>(g, sc, walls, move |vi, j, d, f| {
+        let mut dot = 0.0;
+        for k in 0..D {
+            dot += (vi[k] - at(vs[k], j)) * d[k];
+        }
+        [dot * f]
+    });
+    let sc = &*sc;
     partial.resize(nf.div_ceil(SUM_BLOCK), 0.0);
     rate[..nf]
         .par_chunks_mut(SUM_BLOCK)
@@ -1343,7 +1518,7 @@ fn residual<const D: usize>(
             let mut s = 0.0;
             for (o, r) in rates.iter_mut().enumerate() {
                 let i = c * SUM_BLOCK + o;
-                let dr = density_rate(g, ph, vel, wall_gradient, i);
+                let dr = ph.m * sc.total::<1>(i)[0];
                 let e = match target {
                     Target::Density => rho[i] + dt * dr - ph.rho0,
                     Target::Divergence if interior[i] => dr,
@@ -1412,7 +1587,8 @@ fn apply_and_measure<const D: usize>(
 ) -> f64 {
     let hydrostatic = target == Target::Density;
     wall_kappa(g, ph, k, (hydrostatic, reset), &mut b.kw, &mut b.kr);
-    apply_pressure(g, ph, &b.kr, dt, vel, &mut b.vel_next);
+    let sc = &mut b.scatter;
+    apply_pressure(g, ph, &b.kr, dt, (vel, &mut b.vel_next), sc);
     residual(
         g,
         ph,
@@ -1422,8 +1598,8 @@ fn apply_and_measure<const D: usize>(
         k,
         &b.interior,
         (vel, &b.wall_gradient),
-        &mut b.rate,
-        &mut b.partial,
+        (&mut b.rate, &mut b.partial),
+        sc,
     )
 }
 
@@ -1847,6 +2023,66 @@ mod tests {
     use crate::core::rng::SplitMix64;
     use crate::core::sph_kernels::KernelKind;
 
+    /// `nf + nw` particles uniform in the unit box, the first half of the
+    /// fluid (`nf`) instead clustered around its centre when `clustered`
+    /// (clamped into the box, or wrapped along a periodic axis).
+    fn random_particles<const D: usize>(
+        (nf, nw): (usize, usize),
+        periodic: [bool; D],
+        clustered: bool,
+        rng: &mut SplitMix64,
+    ) -> [Vec<f64>; D] {
+        let mut pos: [Vec<f64>; D] = std::array::from_fn(|_| vec![0.0; nf + nw]);
+        for k in 0..nf + nw {
+            for (a, x) in pos.iter_mut().enumerate() {
+                let v = if clustered && k < nf / 2 {
+                    0.5 + 0.05 * rng.normal()
+                } else {
+                    rng.uniform(0.0, 1.0)
+                };
+                x[k] = if periodic[a] {
+                    v.rem_euclid(1.0)
+                } else {
+                    v.clamp(0.0, 1.0)
+                };
+            }
+        }
+        pos
+    }
+
+    /// [`random_particles`] sorted ([`sort_fluid_and_walls`]) and their
+    /// pairs: positions, the fluid's cells and the pairs.
+    fn random_pairs<const D: usize>(
+        (nf, nw): (usize, usize),
+        kernel: FixedKernel,
+        periodic: [bool; D],
+        clustered: bool,
+        rng: &mut SplitMix64,
+    ) -> ([Vec<f64>; D], CellList<D>, Pairs) {
+        let mut pos = random_particles((nf, nw), periodic, clustered, rng);
+        let cells = CellList::new([0.0; D], [1.0; D], kernel.radius(), periodic).unwrap();
+        let (fluid, walls) = sort_fluid_and_walls(&mut pos, nf, cells);
+        let mut pairs = Pairs::default();
+        pairs.build(&pos, nf, &fluid, &walls, kernel);
+        (pos, fluid, pairs)
+    }
+
+    impl<'a, const D: usize> Geometry<'a, D> {
+        fn new(
+            pos: &'a [Vec<f64>; D],
+            pairs: &'a Pairs,
+            cells: &'a CellList<D>,
+            k: FixedKernel,
+        ) -> Self {
+            Geometry {
+                pos,
+                pairs,
+                cells,
+                kernel: k,
+            }
+        }
+    }
+
     /// The fluid (`0..nf`) and the walls (`nf..`) of `pos` sorted on
     /// `cells` apart and permuted, as the solver keeps them: their cell
     /// lists (in adopted order).
@@ -1883,21 +2119,7 @@ mod tests {
         let kernel = FixedKernel::new(KernelKind::WendlandC2, D, 0.05);
         let radius = kernel.radius();
         let mut rng = SplitMix64::new(11 + reach as u64 + u64::from(clustered));
-        let mut pos: [Vec<f64>; D] = std::array::from_fn(|_| vec![0.0; nf + nw]);
-        for k in 0..nf + nw {
-            for (a, x) in pos.iter_mut().enumerate() {
-                let v = if clustered && k < nf / 2 {
-                    0.5 + 0.05 * rng.normal()
-                } else {
-                    rng.uniform(0.0, 1.0)
-                };
-                x[k] = if periodic[a] {
-                    v.rem_euclid(1.0)
-                } else {
-                    v.clamp(0.0, 1.0)
-                };
-            }
-        }
+        let mut pos = random_particles((nf, nw), periodic, clustered, &mut rng);
         let cells = CellList::with_reach([0.0; D], [1.0; D], radius, periodic, reach).unwrap();
         let (fluid, walls) = sort_fluid_and_walls(&mut pos, nf, cells);
         let mut pairs = Pairs::default();
@@ -1923,6 +2145,15 @@ mod tests {
                 .filter(|&(_, r)| r < radius)
                 .collect();
             let (cols, ws, fs) = pairs.row(i);
+            // Layout: the fluid pairs in increasing index, those above `i`
+            // the upper part, then the walls.
+            let ch = &pairs.chunks[i / ROW_CHUNK];
+            let (o, lo) = (i % ROW_CHUNK, ch.start[i % ROW_CHUNK]);
+            let fluid = &cols[..(ch.fluid_end[o] - lo) as usize];
+            assert!(fluid.windows(2).all(|w| w[0] < w[1]), "row {i}: {fluid:?}");
+            assert!(cols[fluid.len()..].iter().all(|&j| j as usize >= nf));
+            let above: Vec<u32> = fluid.iter().copied().filter(|&j| j as usize > i).collect();
+            assert_eq!(ch.upper_row(o).0, &above[..], "row {i}");
             let mut got: Vec<(usize, f32, f32)> = cols
                 .iter()
                 .zip(ws)
@@ -1997,7 +2228,8 @@ mod tests {
             let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
             assert_eq!(bits(bw), bits(w), "W of row {i}");
             assert_eq!(bits(bf), bits(f), "F of row {i}");
-            assert_eq!(base.fluid_row(i).0, pairs.fluid_row(i).0, "row {i}");
+            let upper = |p: &Pairs| p.chunks[i / ROW_CHUNK].upper_row(i % ROW_CHUNK).0.to_vec();
+            assert_eq!(upper(&base), upper(pairs), "row {i}");
         }
         assert_eq!(base.active, pairs.active);
         assert_eq!(base.wall_start, pairs.wall_start);
@@ -2026,22 +2258,8 @@ mod tests {
         let (nf, nw) = (600, 300);
         let kernel = FixedKernel::new(KernelKind::WendlandC2, 3, 0.06);
         let mut rng = SplitMix64::new(5);
-        let mut pos: [Vec<f64>; 3] = std::array::from_fn(|_| vec![0.0; nf + nw]);
-        for k in 0..nf + nw {
-            for x in pos.iter_mut() {
-                x[k] = rng.uniform(0.0, 1.0);
-            }
-        }
-        let cells = CellList::new([0.0; 3], [1.0; 3], kernel.radius(), [false; 3]).unwrap();
-        let (fluid, walls) = sort_fluid_and_walls(&mut pos, nf, cells);
-        let mut pairs = Pairs::default();
-        pairs.build(&pos, nf, &fluid, &walls, kernel);
-        let g = Geometry {
-            pos: &pos,
-            pairs: &pairs,
-            cells: &fluid,
-            kernel,
-        };
+        let (pos, fluid, pairs) = random_pairs((nf, nw), kernel, [false; 3], false, &mut rng);
+        let g = Geometry::new(&pos, &pairs, &fluid, kernel);
         let vel: [Vec<f64>; 3] = std::array::from_fn(|_| {
             (0..nf + nw)
                 .map(|k| if k < nf { rng.uniform(-1.0, 1.0) } else { 0.0 })
@@ -2087,6 +2305,95 @@ mod tests {
         non_pressure(&g, &ph, &vel, &vw, (&rho, &inv_rho), &mut swept);
         let moved = swept.iter().filter(|a| **a != gravity).count();
         assert!(moved > nf * 9 / 10, "{moved} of {nf} felt the viscosity");
+    }
+
+    /// [`scatter_sweep`]'s half sweeps against the full rows summed
+    /// directly: a pair force `(q_i + q_j) F_ij (x_i - x_j)` (antisymmetric)
+    /// with a per-row wall part, and a rate `F_ij (v_i - v_j) . (x_i -
+    /// x_j)` (symmetric), on uniform and clustered particles, 3D and 2D
+    /// with a periodic axis; the sums the same bit for bit on one thread
+    /// and on three (fixed tasks).
+    #[test]
+    fn half_sweeps_match_full_rows() {
+        fn check<const D: usize>(periodic: [bool; D], clustered: bool) {
+            let (nf, nw) = (1500, 300);
+            let kernel = FixedKernel::new(KernelKind::CubicSpline, D, 0.04);
+            let mut rng = SplitMix64::new(17 + u64::from(clustered));
+            let (pos, fluid, pairs) = random_pairs((nf, nw), kernel, periodic, clustered, &mut rng);
+            let g = Geometry::new(&pos, &pairs, &fluid, kernel);
+            let q: Vec<f64> = (0..nf + nw).map(|_| rng.uniform(-1.0, 1.0)).collect();
+            let vel: [Vec<f64>; D] =
+                std::array::from_fn(|_| (0..nf + nw).map(|_| rng.uniform(-1.0, 1.0)).collect());
+            let q = &q[..];
+            let force = |sc: &mut Scatter| {
+                let walls = |i: usize| {
+                    let mut a = [0.0; D];
+                    g.for_part(i, RowChunk::wall_pairs, |j, d, f| {
+                        for x in 0..D {
+                            a[x] += (q[i] + q[j]) * f * d[x];
+                        }
+                    });
+                    (q[i], a)
+                };
+                scatter_sweep::<D, D, true, _>(&g, sc, walls, move |&qi, j, d, f| {
+                    std::array::from_fn(|x| (qi + q[j]) * f * d[x])
+                });
+                (0..nf).map(|i| sc.total::<D>(i)).collect::<Vec<_>>()
+            };
+            let vs: [&[f64]; D] = std::array::from_fn(|k| &vel[k][..]);
+            let rate = |sc: &mut Scatter| {
+                let row = |i: usize| (std::array::from_fn::<f64, D, _>(|k| vs[k][i]), [0.0]);
+                scatter_sweep::<D, 1, false, _>(&g, sc, row, move |vi, j, d, f| {
+                    [f * (0..D).map(|k| (vi[k] - vs[k][j]) * d[k]).sum::<f64>()]
+                });
+                (0..nf).map(|i| sc.total::<1>(i)[0]).collect::<Vec<_>>()
+            };
+            let mut sc = Scatter::default();
+            let (got_force, got_rate) = (force(&mut sc), rate(&mut sc));
+            assert!(sc.tasks.len() > 1, "one task only: nothing crosses tasks");
+            let (mut scale_f, mut scale_r, mut off_f, mut off_r) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+            for i in 0..nf {
+                let (mut a, mut r) = ([0.0; D], 0.0);
+                g.for_pairs(i, |j, d, _, f| {
+                    for x in 0..D {
+                        a[x] += (q[i] + q[j]) * f * d[x];
+                    }
+                    if j < nf {
+                        r += f * (0..D).map(|k| (vel[k][i] - vel[k][j]) * d[k]).sum::<f64>();
+                    }
+                });
+                for x in 0..D {
+                    scale_f = scale_f.max(a[x].abs());
+                    off_f = off_f.max((got_force[i][x] - a[x]).abs());
+                }
+                scale_r = scale_r.max(r.abs());
+                off_r = off_r.max((got_rate[i] - r).abs());
+            }
+            assert!(
+                off_f <= 1e-12 * scale_f,
+                "force off by {off_f} of {scale_f}"
+            );
+            assert!(off_r <= 1e-12 * scale_r, "rate off by {off_r} of {scale_r}");
+            let on = |threads: usize| {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads);
+                let both = || {
+                    (
+                        force(&mut Scatter::default()),
+                        rate(&mut Scatter::default()),
+                    )
+                };
+                pool.build().unwrap().install(both)
+            };
+            let (one, three) = (on(1), on(3));
+            assert!(
+                one == three && one == (got_force, got_rate),
+                "sums depend on the threads"
+            );
+        }
+        for clustered in [false, true] {
+            check::<3>([false; 3], clustered);
+            check::<2>([true, false], clustered);
+        }
     }
 
     /// The kernel gradients `(j, grad W_ij)` of every particle of a
