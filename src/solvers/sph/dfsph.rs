@@ -90,7 +90,9 @@
 //!
 //! Layout: the fluid is the first `n_fluid` particles, cell-sorted every
 //! step; the walls follow, static, cell-sorted once. Only the fluid has
-//! rows of pairs ([`Pairs`]); the walls' rows are the transposed
+//! rows of pairs ([`Pairs`]), each fluid pair stored once (in the row of
+//! its lower index: every sweep over the fluid's pairs is a half sweep,
+//! [`scatter_sweep`]); the walls' rows are the transposed
 //! fluid-wall pairs of the active walls (those with fluid neighbours), so
 //! a wall away from the fluid costs nothing per step or iteration.
 //!
@@ -109,8 +111,9 @@
 //! support) and 11 % (the default) faster on the 3D dam break at 1e4 (2
 //! threads, medians of eight and six alternating runs) than the full rows
 //! visited from both ends. Per step: the fluid's cell sort and one pass over
-//! the candidates that stores the pairs' kernel values and gradient
-//! factors (one square root and one kernel evaluation per pair), the
+//! the candidates (of the fluid, those above the row) that stores the
+//! pairs' kernel values and gradient factors (one square root and one
+//! kernel evaluation per stored pair), the
 //! walls' transposition, one sweep for `rho` and `alpha` and one for the
 //! non-pressure forces.
 //! Nothing is allocated: every buffer lives in [`Buffers`] and [`Pairs`].
@@ -376,9 +379,10 @@ impl<const D: usize> Physics<D> {
 ///
 /// Layout: the fluid is the first `n_fluid` particles, cell-sorted every
 /// step; the walls follow, cell-sorted once (they are static). Only the
-/// fluid has rows (its fluid and wall neighbours, compressed, in the order
-/// of the candidate runs: fluid cells, then wall cells, with the offset
-/// where each row's wall pairs begin), stored by chunks
+/// fluid has rows: its fluid neighbours above it (each fluid pair once, in
+/// the row of its lower index, for the half sweeps of [`scatter_sweep`];
+/// in increasing index) and all its wall neighbours, compressed, with the
+/// offset where each row's wall pairs begin, stored by chunks
 /// of [`ROW_CHUNK`] consecutive rows, each chunk's entries contiguous and
 /// written by the task that finds them (no copy into one array). The
 /// walls' rows (their fluid neighbours, which the wall pressure and the
@@ -414,9 +418,6 @@ struct RowChunk {
     /// Per row, the offset where its wall pairs begin (its fluid pairs
     /// come first, in increasing index).
     fluid_end: Vec<u32>,
-    /// Per row `i`, the offset where its fluid pairs `j > i` begin (the
-    /// upper half that the half sweeps visit, [`scatter_sweep`]).
-    upper: Vec<u32>,
     /// The largest fluid neighbour index of the chunk's rows (0 if none).
     max_fluid: u32,
     /// Neighbour index, `W_ij` and `F_ij` of each pair.
@@ -438,13 +439,6 @@ struct RowChunk {
 }
 
 impl RowChunk {
-    /// Neighbour indices, `W` and `F` of row `o` of the chunk.
-    #[inline]
-    fn row(&self, o: usize) -> (&[u32], &[f32], &[f32]) {
-        let (lo, hi) = (self.start[o] as usize, self.start[o + 1] as usize);
-        (&self.j[lo..hi], &self.w[lo..hi], &self.f[lo..hi])
-    }
-
     /// Neighbour indices and `W` of row `o`'s wall pairs.
     #[inline]
     fn wall_row(&self, o: usize) -> (&[u32], &[f32]) {
@@ -452,18 +446,18 @@ impl RowChunk {
         (&self.j[lo..hi], &self.w[lo..hi])
     }
 
-    /// Neighbour indices and `F` of row `o`'s upper fluid pairs (`j > i`).
+    /// Neighbour indices, `W` and `F` of row `o`'s fluid pairs (`j > i`).
     #[inline]
-    fn upper_row(&self, o: usize) -> (&[u32], &[f32]) {
-        let (lo, hi) = (self.upper[o] as usize, self.fluid_end[o] as usize);
-        (&self.j[lo..hi], &self.f[lo..hi])
+    fn upper_row(&self, o: usize) -> (&[u32], &[f32], &[f32]) {
+        let (lo, hi) = (self.start[o] as usize, self.fluid_end[o] as usize);
+        (&self.j[lo..hi], &self.w[lo..hi], &self.f[lo..hi])
     }
 
-    /// Neighbour indices and `F` of row `o`'s wall pairs.
+    /// Neighbour indices, `W` and `F` of row `o`'s wall pairs.
     #[inline]
-    fn wall_pairs(&self, o: usize) -> (&[u32], &[f32]) {
+    fn wall_pairs(&self, o: usize) -> (&[u32], &[f32], &[f32]) {
         let (lo, hi) = (self.fluid_end[o] as usize, self.start[o + 1] as usize);
-        (&self.j[lo..hi], &self.f[lo..hi])
+        (&self.j[lo..hi], &self.w[lo..hi], &self.f[lo..hi])
     }
 }
 
@@ -549,12 +543,6 @@ impl Pairs {
             .for_each(|(c, ch)| run_with(isa, BuildRows { c, ch, input }));
         self.total = self.chunks[..n_chunks].iter().map(|c| c.j.len()).sum();
         self.transpose_walls(nf, np - nf);
-    }
-
-    /// Neighbour indices, `W` and `F` of fluid particle `i`'s row.
-    #[inline]
-    fn row(&self, i: usize) -> (&[u32], &[f32], &[f32]) {
-        self.chunks[i / ROW_CHUNK].row(i % ROW_CHUNK)
     }
 
     /// The active walls' rows from the fluid-wall pairs: a counting sort
@@ -713,7 +701,6 @@ impl<const D: usize> IsaKernel for BuildRows<'_, D> {
         let RowChunk {
             start,
             fluid_end,
-            upper,
             max_fluid,
             j: cols,
             w: ws,
@@ -728,7 +715,6 @@ impl<const D: usize> IsaKernel for BuildRows<'_, D> {
         start.clear();
         start.push(0);
         fluid_end.clear();
-        upper.clear();
         *max_fluid = 0;
         cols.clear();
         ws.clear();
@@ -760,14 +746,22 @@ impl<const D: usize> IsaKernel for BuildRows<'_, D> {
                 last = cell;
             }
             let p: [f64; D] = std::array::from_fn(|a| pos[a][i]);
+            // A row keeps its fluid neighbours above it: without a
+            // periodic axis the candidates are in increasing index (the
+            // fluid's, then the walls'), so those up to `i` are skipped.
+            let first = if fast {
+                cand_j[..n].partition_point(|&j| j as usize <= i)
+            } else {
+                0
+            };
             // Per block of 64 candidates, one pass of squared
             // distances (about 5 flops each) that sets a bit per
             // candidate inside the support, then the set bits
             // are kept (a branch per kept pair, none per
             // candidate).
             let mut k = 0;
-            for (c, rs) in r2[..n].chunks_mut(64).enumerate() {
-                let base = 64 * c;
+            for (c, rs) in r2[first..n].chunks_mut(64).enumerate() {
+                let base = first + 64 * c;
                 let mut mask = 0u64;
                 if fast {
                     let xs: [&[f64]; D] =
@@ -805,16 +799,17 @@ impl<const D: usize> IsaKernel for BuildRows<'_, D> {
                 sort_by_index(&mut kept_j[..fluid], &mut kept_r[..fluid]);
             }
             debug_assert!(kept_j[..fluid].windows(2).all(|w| w[0] < w[1]));
+            // Each fluid pair once, in the row of its lower index.
             let below = kept_j[..fluid].partition_point(|&j| (j as usize) < i);
-            upper.push((at + below) as u32);
-            if fluid > 0 {
+            if fluid > below {
                 *max_fluid = (*max_fluid).max(kept_j[fluid - 1]);
             }
-            fluid_end.push((at + fluid) as u32);
-            cols.extend_from_slice(&kept_j[..k]);
-            ws.resize(at + k, 0.0);
-            fs.resize(at + k, 0.0);
-            kernel.w_and_grad_squared(&kept_r[..k], &mut ws[at..], &mut fs[at..]);
+            fluid_end.push((at + fluid - below) as u32);
+            let kept = below..k;
+            cols.extend_from_slice(&kept_j[kept.clone()]);
+            ws.resize(at + kept.len(), 0.0);
+            fs.resize(at + kept.len(), 0.0);
+            kernel.w_and_grad_squared(&kept_r[kept], &mut ws[at..], &mut fs[at..]);
             start.push(cols.len() as u32);
         }
     }
@@ -847,7 +842,8 @@ fn gather<const D: usize>(
 /// As [`gather`], keeping only the candidates closer than `sqrt(rr)` to
 /// the bounding box of the fluid particles of `cell` (those from `i` on
 /// while their cell is `cell`, in `fluid`'s order): no other can be a
-/// neighbour of any of them. With cells as wide as the support this keeps
+/// neighbour of any of them; of the fluid only those above `i` (each row
+/// keeps its fluid neighbours above it). With cells as wide as the support this keeps
 /// about 0.76 of the 27 cells' candidates in 3D (the box swept by the
 /// support's ball), so each of the cell's rows measures fewer distances.
 /// Plain differences (no periodic axis). O(candidates): a bit per
@@ -880,6 +876,13 @@ fn gather_near_box<const D: usize>(
     let mut k = 0;
     for &(a0, a1) in runs {
         let (a0, a1) = (a0 as usize, a1 as usize);
+        // The rows keep their fluid neighbours above them (from `i + 1`,
+        // the cell's first row, on).
+        let a0 = if a1 <= nf {
+            a0.clamp(i + 1, a1.max(i + 1))
+        } else {
+            a0
+        };
         let mut b0 = a0;
         while b0 < a1 {
             let b1 = (b0 + 64).min(a1);
@@ -970,24 +973,6 @@ impl<const D: usize> Geometry<'_, D> {
         self.pairs.rows
     }
 
-    /// Calls `f(j, x_i - x_j, W_ij, F_ij)` for the neighbours of fluid
-    /// particle `i` inside the support (`grad W_ij = F_ij (x_i - x_j)`;
-    /// `j >= nf` for walls), from the stored pairs: three subtractions per
-    /// pair.
-    #[inline]
-    fn for_pairs(&self, i: usize, mut f: impl FnMut(usize, [f64; D], f64, f64)) {
-        let xi = self.point(i);
-        let p = self.pairs;
-        let (cols, ws, fs) = p.row(i);
-        let periodic = p.periodic;
-        // One call site of `f` (inlined); the branch on the minimum image
-        // goes the same way for every pair.
-        for ((&j, &w), &g) in cols.iter().zip(ws).zip(fs) {
-            let j = j as usize;
-            f(j, self.offset(&xi, j, periodic), w as f64, g as f64);
-        }
-    }
-
     /// `x_i - x_j` from `xi = x_i` (the minimum image where `periodic`):
     /// three subtractions.
     #[inline(always)]
@@ -999,23 +984,18 @@ impl<const D: usize> Geometry<'_, D> {
         }
     }
 
-    /// As [`Self::for_pairs`], for the pairs of one part of the row
-    /// (`part`: [`RowChunk::upper_row`] or [`RowChunk::wall_pairs`]):
-    /// `f(j, x_i - x_j, F_ij)`.
+    /// Calls `f(b, x_i - x_b, W_ib, F_ib)` for the wall neighbours `b` of
+    /// fluid particle `i` (`grad W_ib = F_ib (x_i - x_b)`), from the stored
+    /// pairs: three subtractions per pair.
     #[inline(always)]
-    fn for_part(
-        &self,
-        i: usize,
-        part: impl Fn(&RowChunk, usize) -> (&[u32], &[f32]),
-        mut f: impl FnMut(usize, [f64; D], f64),
-    ) {
+    fn for_walls(&self, i: usize, mut f: impl FnMut(usize, [f64; D], f64, f64)) {
         let xi = self.point(i);
         let p = self.pairs;
-        let (cols, fs) = part(&p.chunks[i / ROW_CHUNK], i % ROW_CHUNK);
+        let (cols, ws, fs) = p.chunks[i / ROW_CHUNK].wall_pairs(i % ROW_CHUNK);
         let periodic = p.periodic;
-        for (&j, &g) in cols.iter().zip(fs) {
+        for ((&j, &w), &g) in cols.iter().zip(ws).zip(fs) {
             let j = j as usize;
-            f(j, self.offset(&xi, j, periodic), g as f64);
+            f(j, self.offset(&xi, j, periodic), w as f64, g as f64);
         }
     }
 
@@ -1069,24 +1049,25 @@ impl Scatter {
 }
 
 /// A half sweep over the fluid's pairs (Newton's third law): for every
-/// fluid particle `i` the `K` sums `row(i).1 + sum_{j fluid} term(i, j)`,
-/// where `term(j, i) = -term(i, j)` with `NEG` (a pair force), else
-/// `term(i, j)` (a symmetric term such as a density rate), into `sc` (read them
-/// with [`Scatter::total`]). `row(i)` gives the row's context (passed to
-/// `term`, e.g. `v_i`) and its other sums (e.g. over its walls); `term`
-/// gets `j`, `x_i - x_j` and `F_ij`. Each fluid pair is visited once, from
-/// its lower index ([`RowChunk::upper_row`]), and adds to both rows: the
+/// fluid particle `i` the `K` sums `row(i).1 + sum_{j fluid} t(i, j)`
+/// into `sc` (read them with [`Scatter::total`]). `row(i)` gives the
+/// row's context (passed to `term`, e.g. `v_i`) and its other sums (e.g.
+/// over its walls); `term` gets `j`, `x_i - x_j`, `W_ij` and `F_ij` of a
+/// pair `i < j` and returns `(t(i, j), t(j, i))` (for a pair force `t(j,
+/// i) = -t(i, j)`, for a density rate the same). Each fluid pair is
+/// stored once, in the row of its lower index ([`RowChunk::upper_row`]),
+/// visited once and added to both rows: the
 /// rows are cut into at most [`SCATTER_TASKS`] tasks of whole chunks, each
 /// adding into a buffer of its own that covers its rows and the rows past
 /// its end that its pairs reach (about two layers of cells ahead in the
 /// cell order). No locks, no atomics; the sums' order is fixed. Cost per
 /// fluid pair: one `term` and `2 K` additions, half the visits of a full
 /// sweep.
-fn scatter_sweep<const D: usize, const K: usize, const NEG: bool, R>(
+fn scatter_sweep<const D: usize, const K: usize, R>(
     g: &Geometry<D>,
     sc: &mut Scatter,
     row: impl Fn(usize) -> (R, [f64; K]) + Sync,
-    term: impl Fn(&R, usize, [f64; D], f64) -> [f64; K] + Sync,
+    term: impl Fn(&R, usize, [f64; D], f64, f64) -> ([f64; K], [f64; K]) + Sync,
 ) {
     let p = g.pairs;
     let nf = p.rows;
@@ -1121,27 +1102,22 @@ fn scatter_sweep<const D: usize, const K: usize, const NEG: bool, R>(
             for i in lo..hi {
                 let (ctx, mut a) = row(i);
                 let xi: [f64; D] = std::array::from_fn(|k| xs[k][i]);
-                let (cols, fs) = p.chunks[i / ROW_CHUNK].upper_row(i % ROW_CHUNK);
-                for (&j, &f) in cols.iter().zip(fs) {
+                let (cols, ws, fs) = p.chunks[i / ROW_CHUNK].upper_row(i % ROW_CHUNK);
+                for ((&j, &w), &f) in cols.iter().zip(ws).zip(fs) {
                     let j = j as usize;
                     let d = if periodic {
                         g.cells.delta(&xi, &g.point(j))
                     } else {
                         std::array::from_fn(|k| xi[k] - at(xs[k], j))
                     };
-                    let c = term(&ctx, j, d, f as f64);
+                    let (ci, cj) = term(&ctx, j, d, w as f64, f as f64);
                     let o = (j - lo) * K;
                     debug_assert!(o + K <= sums.len());
                     for k in 0..K {
-                        a[k] += c[k];
+                        a[k] += ci[k];
                         // SAFETY: `j < hi + reach` (the reach is the
                         // task's largest neighbour index), so in bounds.
-                        let s = unsafe { sums.get_unchecked_mut(o + k) };
-                        if NEG {
-                            *s -= c[k];
-                        } else {
-                            *s += c[k];
-                        }
+                        unsafe { *sums.get_unchecked_mut(o + k) += cj[k] };
                     }
                 }
                 for (k, v) in a.iter().enumerate() {
@@ -1192,7 +1168,7 @@ pub struct Buffers<const D: usize> {
     /// [`SUM_BLOCK`] fluid particles.
     partial: Vec<f64>,
     /// Scratch of the half sweeps.
-    scatter: Scatter,
+    pub scatter: Scatter,
 }
 
 /// What the solves report.
@@ -1258,7 +1234,8 @@ impl<const D: usize> Buffers<D> {
 /// the walls keep `rho0`; at the free surface under
 /// [`SurfaceDensity::Continuity`] at least `Buffers::rho_continuity`),
 /// their inverses (`Buffers::inv_rho`), the factors `alpha_i` and the
-/// interior flags. One sweep over the pairs.
+/// interior flags. One half sweep over the fluid's pairs
+/// ([`scatter_sweep`]), then a pass over the fluid with its walls' pairs.
 pub fn densities_and_factors<const D: usize>(
     g: &Geometry<D>,
     ph: &Physics<D>,
@@ -1270,6 +1247,27 @@ pub fn densities_and_factors<const D: usize>(
     let continuity = ph.holds_surface();
     // `h |sum_j V_j grad W_ij| > SURFACE_GRADIENT` with `V = m / rho0`.
     let surface = (SURFACE_GRADIENT * ph.rho0 / g.kernel.h()).powi(2);
+    let m = ph.m;
+    // The fluid pairs' sums, [`DENSITY_SUMS`] per particle: `W`, the count,
+    // `|m grad W|^2`, `m grad W` (antisymmetric).
+    scatter_sweep(
+        g,
+        &mut b.scatter,
+        |_| ((), [0.0; DENSITY_SUMS]),
+        |_, _, d, w, f| {
+            let mut ci = [w, f64::from(u8::from(w > 0.0)), 0.0, 0.0, 0.0, 0.0];
+            for k in 0..D {
+                ci[3 + k] = m * f * d[k];
+                ci[2] += ci[3 + k] * ci[3 + k];
+            }
+            let mut cj = ci;
+            for k in 0..D {
+                cj[3 + k] = -ci[3 + k];
+            }
+            (ci, cj)
+        },
+    );
+    let sc = &b.scatter;
     let rho_c = &b.rho_continuity;
     let wall_gradient: [DisjointWrites<f64>; D] =
         b.wall_gradient.each_mut().map(|v| DisjointWrites::new(v));
@@ -1279,34 +1277,26 @@ pub fn densities_and_factors<const D: usize>(
         .zip(b.interior[..nf].par_iter_mut())
         .enumerate()
         .for_each(|(i, ((r, fac), inside))| {
-            let mut sum_w = w0;
-            let mut grad = [0.0; D];
-            let mut sq = 0.0;
-            let mut count = 1;
+            let t = sc.total::<DENSITY_SUMS>(i);
+            let mut sum_w = w0 + t[0];
+            let mut count = 1 + t[1] as usize;
+            let sq = t[2];
+            let mut grad: [f64; D] = std::array::from_fn(|k| t[3 + k]);
             let mut gw = [0.0; D];
-            g.for_pairs(i, |j, d, w, f| {
+            g.for_walls(i, |_, d, w, f| {
                 sum_w += w;
                 // A dry wall's pairs are zeroed ([`Pairs::drop_walls`]).
                 count += usize::from(w > 0.0);
-                let mut g2 = 0.0;
                 for k in 0..D {
-                    let gk = ph.m * f * d[k];
-                    grad[k] += gk;
-                    g2 += gk * gk;
-                }
-                if j < nf {
-                    sq += g2;
-                } else {
-                    for k in 0..D {
-                        gw[k] += f * d[k];
-                    }
+                    grad[k] += m * f * d[k];
+                    gw[k] += f * d[k];
                 }
             });
             for (out, v) in wall_gradient.iter().zip(gw) {
                 // SAFETY: entry i of each axis is written by this task only.
                 unsafe { out.write(i, v) };
             }
-            *r = ph.m * sum_w;
+            *r = m * sum_w;
             let g2: f64 = grad.iter().map(|x| x * x).sum();
             if continuity && g2 > surface {
                 *r = r.max(rho_c[i]);
@@ -1325,6 +1315,10 @@ pub fn densities_and_factors<const D: usize>(
         .for_each(|(q, r)| *q = 1.0 / r);
     b.inv_rho[nf..].fill(1.0 / ph.rho0);
 }
+
+/// Sums per fluid particle of [`densities_and_factors`]' half sweep (3 +
+/// the largest `D`).
+const DENSITY_SUMS: usize = 6;
 
 /// Adami's wall pressure in `k` units from the fluid's total `k`:
 /// `k_b = sum_f (k_f + g . (x_b - x_f)) W_bf / sum_f W_bf` (without the
@@ -1409,7 +1403,7 @@ fn apply_pressure<const D: usize>(
     let walls = |i: usize| {
         let ki = kr[i];
         let mut a = [0.0; D];
-        g.for_part(i, RowChunk::wall_pairs, |j, d, f| {
+        g.for_walls(i, |j, d, _, f| {
             let s = (ki + at(kr, j)) * f;
             for x in 0..D {
                 a[x] += s * d[x];
@@ -1418,9 +1412,10 @@ fn apply_pressure<const D: usize>(
         (ki, a)
     };
     // The pair's force on `j` is minus that on `i`.
-    scatter_sweep::<D, D, true, _>(g, sc, walls, move |&ki, j, d, f| {
+    scatter_sweep(g, sc, walls, move |&ki, j, d, _, f| {
         let s = (ki + at(kr, j)) * f;
-        std::array::from_fn(|x| s * d[x])
+        let c: [f64; D] = std::array::from_fn(|x| s * d[x]);
+        (c, c.map(|v| -v))
     });
     let sc = &*sc;
     let out: [DisjointWrites<f64>; D] = next.each_mut().map(|v| DisjointWrites::new(v));
@@ -1501,12 +1496,12 @@ fn residual<const D: usize>(
     };
     // Symmetric: the pair adds the same to both rates.
     let vs: [&[f64]; D] = std::array::from_fn(|k| &vel[k][..]);
-    scatter_sweep::<D, 1, false, _>(g, sc, walls, move |vi, j, d, f| {
+    scatter_sweep(g, sc, walls, move |vi, j, d, _, f| {
         let mut dot = 0.0;
         for k in 0..D {
             dot += (vi[k] - at(vs[k], j)) * d[k];
         }
-        [dot * f]
+        ([dot * f], [dot * f])
     });
     let sc = &*sc;
     partial.resize(nf.div_ceil(SUM_BLOCK), 0.0);
@@ -1827,15 +1822,16 @@ pub fn wall_velocity<const D: usize>(g: &Geometry<D>, vel: &[Vec<f64>; D], vw: &
 /// evaluated branch-free (approaching or not is a coin flip per pair): on
 /// the 3D dam break at 1e4 particles the sweep (with the walls' no-slip
 /// velocities) took 3.0-3.2 ms instead of 5.4-5.5 with the branch and
-/// three divisions, 2 threads. Without viscosity ([`Physics::viscous`])
-/// the body force alone, O(fluid).
+/// three divisions, 2 threads (before the half sweep, [`scatter_sweep`]).
+/// Without viscosity ([`Physics::viscous`]) the body force alone,
+/// O(fluid).
 pub fn non_pressure<const D: usize>(
     g: &Geometry<D>,
     ph: &Physics<D>,
     vel: &[Vec<f64>; D],
     vw: &[Vec<f64>; D],
     (rho, inv_rho): (&[f64], &[f64]),
-    acc: &mut [[f64; D]],
+    (acc, sc): (&mut [[f64; D]], &mut Scatter),
 ) -> f64 {
     let h = g.kernel.h();
     let eps = 0.01 * h * h;
@@ -1851,38 +1847,43 @@ pub fn non_pressure<const D: usize>(
         acc[..nf].par_iter_mut().for_each(|a| *a = ph.g);
         return ph.g.iter().map(|x| x * x).sum::<f64>().sqrt();
     }
+    let vs: [&[f64]; D] = std::array::from_fn(|k| &vel[k][..]);
+    let row = |i: usize| {
+        let vi: [f64; D] = std::array::from_fn(|a| vs[a][i]);
+        let (ri, inv_ri) = (rho[i], inv_rho[i]);
+        let mut a = [0.0; D];
+        g.for_walls(i, |j, d, _, f| {
+            // A wall: at rest in the artificial viscosity, its no-slip
+            // velocity in the laminar one.
+            let vdx: f64 = (0..D).map(|k| vi[k] * d[k]).sum();
+            let vij: [f64; D] = std::array::from_fn(|k| vi[k] - at(&vw[k], j));
+            let visc = c_visc * (inv_ri + at(inv_rho, j)) * f;
+            let r2: f64 = d.iter().map(|x| x * x).sum();
+            let av = c_av * vdx.min(0.0) * f / ((r2 + eps) * (ri + at(rho, j)));
+            for k in 0..D {
+                a[k] += av * d[k] + visc * vij[k];
+            }
+        });
+        ((vi, ri, inv_ri), a)
+    };
+    // The pair's force on `j` is minus that on `i`.
+    scatter_sweep(g, sc, row, move |&(vi, ri, inv_ri), j, d, _, f| {
+        let vij: [f64; D] = std::array::from_fn(|k| vi[k] - at(vs[k], j));
+        let vdx: f64 = (0..D).map(|k| vij[k] * d[k]).sum();
+        let visc = c_visc * (inv_ri + at(inv_rho, j)) * f;
+        let r2: f64 = d.iter().map(|x| x * x).sum();
+        let av = c_av * vdx.min(0.0) * f / ((r2 + eps) * (ri + at(rho, j)));
+        let c: [f64; D] = std::array::from_fn(|k| av * d[k] + visc * vij[k]);
+        (c, c.map(|v| -v))
+    });
+    let sc = &*sc;
     acc[..nf]
         .par_iter_mut()
         .enumerate()
         .map(|(i, out)| {
-            let vi: [f64; D] = std::array::from_fn(|a| vel[a][i]);
-            let (ri, inv_ri) = (rho[i], inv_rho[i]);
-            let mut a = ph.g;
-            g.for_pairs(i, |j, d, _, f| {
-                let mut vdx = 0.0;
-                let mut vij = [0.0; D];
-                if j >= nf {
-                    // A wall: at rest in the artificial viscosity, its
-                    // no-slip velocity in the laminar one.
-                    for k in 0..D {
-                        vdx += vi[k] * d[k];
-                        vij[k] = vi[k] - at(&vw[k], j);
-                    }
-                } else {
-                    for k in 0..D {
-                        vij[k] = vi[k] - at(&vel[k], j);
-                        vdx += vij[k] * d[k];
-                    }
-                }
-                let visc = c_visc * (inv_ri + at(inv_rho, j)) * f;
-                let r2: f64 = d.iter().map(|x| x * x).sum();
-                let av = c_av * vdx.min(0.0) * f / ((r2 + eps) * (ri + at(rho, j)));
-                for k in 0..D {
-                    a[k] += av * d[k] + visc * vij[k];
-                }
-            });
-            *out = a;
-            a.iter().map(|x| x * x).sum::<f64>()
+            let t = sc.total::<D>(i);
+            *out = std::array::from_fn(|k| ph.g[k] + t[k]);
+            out.iter().map(|x| x * x).sum::<f64>()
         })
         .reduce(|| 0.0, f64::max)
         .sqrt()
@@ -1904,36 +1905,49 @@ pub fn non_pressure<const D: usize>(
 /// 6.9 % of the layer mode (Wendland C2 at 1.5 in 2D; 2.6 % of the
 /// checkerboard). The particles' dynamics use the raw `k`: the filter is
 /// the output's. Falls back to the plain kernel average where the fit is
-/// singular (too few neighbours). Cost: one sweep over the fluid's pairs,
-/// `(D + 1)^2` products per pair, and a `(D + 1)`-square solve per
-/// particle.
+/// singular (too few neighbours). Cost: one half sweep over the fluid's
+/// pairs ([`scatter_sweep`]), `2 (D + 1)^2` products per pair, and a `(D +
+/// 1)`-square solve per particle.
 pub fn reported_pressure<const D: usize>(g: &Geometry<D>, raw: &[f64]) -> Vec<f64> {
     let nf = g.nf();
     let (w0, inv_h) = (g.kernel.w0(), 1.0 / g.kernel.h());
     let n = D + 1;
+    // Per particle the moments `m` (4 x 4, row-major) and the right-hand
+    // side `r` (4) of its fit, from the fluid pairs. The basis at the
+    // neighbour `(1, (x_j - x_i) / h)` flips its linear part from one end
+    // of the pair to the other.
+    let mut sc = Scatter::default();
+    scatter_sweep(
+        g,
+        &mut sc,
+        |i| (raw[i], [0.0; 20]),
+        |&pi, j, d, w, _| {
+            let mut e = [1.0, 0.0, 0.0, 0.0];
+            for a in 0..D {
+                e[a + 1] = -d[a] * inv_h;
+            }
+            let flip = |a: usize| if a == 0 { 1.0 } else { -1.0 };
+            let (mut ci, mut cj) = ([0.0; 20], [0.0; 20]);
+            for a in 0..n {
+                ci[16 + a] = w * raw[j] * e[a];
+                cj[16 + a] = w * pi * e[a] * flip(a);
+                for b in 0..n {
+                    ci[4 * a + b] = w * e[a] * e[b];
+                    cj[4 * a + b] = ci[4 * a + b] * flip(a) * flip(b);
+                }
+            }
+            (ci, cj)
+        },
+    );
     (0..nf)
         .into_par_iter()
         .map(|i| {
-            let mut m = [[0.0; 4]; 4];
-            let mut r = [0.0; 4];
-            m[0][0] = w0;
-            r[0] = w0 * raw[i];
-            g.for_pairs(i, |j, d, w, _| {
-                if j >= nf {
-                    return;
-                }
-                // The basis (1, (x_j - x_i) / h) at the neighbour.
-                let mut e = [1.0, 0.0, 0.0, 0.0];
-                for a in 0..D {
-                    e[a + 1] = -d[a] * inv_h;
-                }
-                for a in 0..n {
-                    r[a] += w * raw[j] * e[a];
-                    for b in 0..n {
-                        m[a][b] += w * e[a] * e[b];
-                    }
-                }
-            });
+            let t = sc.total::<20>(i);
+            let mut m: [[f64; 4]; 4] =
+                std::array::from_fn(|a| std::array::from_fn(|b| t[4 * a + b]));
+            let mut r: [f64; 4] = std::array::from_fn(|a| t[16 + a]);
+            m[0][0] += w0;
+            r[0] += w0 * raw[i];
             let shepard = r[0] / m[0][0];
             solve_small(&mut m, &mut r, n).unwrap_or(shepard)
         })
@@ -2139,27 +2153,22 @@ mod tests {
         let mut total = 0;
         let mut wall_rows: Vec<Vec<(u32, f32)>> = vec![Vec::new(); nw];
         for i in 0..nf {
-            let want: Vec<(usize, f64)> = (0..nf + nw)
-                .filter(|&j| j != i)
+            // Each fluid pair in the row of its lower index, each wall pair
+            // in the fluid particle's.
+            let want: Vec<(usize, f64)> = (i + 1..nf + nw)
                 .map(|j| (j, dist(i, j)))
                 .filter(|&(_, r)| r < radius)
                 .collect();
-            let (cols, ws, fs) = pairs.row(i);
-            // Layout: the fluid pairs in increasing index, those above `i`
-            // the upper part, then the walls.
-            let ch = &pairs.chunks[i / ROW_CHUNK];
-            let (o, lo) = (i % ROW_CHUNK, ch.start[i % ROW_CHUNK]);
-            let fluid = &cols[..(ch.fluid_end[o] - lo) as usize];
-            assert!(fluid.windows(2).all(|w| w[0] < w[1]), "row {i}: {fluid:?}");
-            assert!(cols[fluid.len()..].iter().all(|&j| j as usize >= nf));
-            let above: Vec<u32> = fluid.iter().copied().filter(|&j| j as usize > i).collect();
-            assert_eq!(ch.upper_row(o).0, &above[..], "row {i}");
-            let mut got: Vec<(usize, f32, f32)> = cols
-                .iter()
-                .zip(ws)
-                .zip(fs)
-                .map(|((&j, &w), &f)| (j as usize, w, f))
-                .collect();
+            // Layout: the fluid pairs in increasing index, then the walls.
+            let (ch, o) = (&pairs.chunks[i / ROW_CHUNK], i % ROW_CHUNK);
+            let (fluid, walls) = (ch.upper_row(o), ch.wall_pairs(o));
+            assert!(fluid.0.windows(2).all(|w| w[0] < w[1]), "row {i}");
+            assert!(walls.0.iter().all(|&j| j as usize >= nf), "row {i}");
+            let entries = |(j, w, f): (&[u32], &[f32], &[f32])| {
+                let (j, w, f) = (j.to_vec(), w.to_vec(), f.to_vec());
+                (0..j.len()).map(move |k| (j[k] as usize, w[k], f[k]))
+            };
+            let mut got: Vec<(usize, f32, f32)> = entries(fluid).chain(entries(walls)).collect();
             got.sort_by_key(|g| g.0);
             assert_eq!(
                 got.iter().map(|g| g.0).collect::<Vec<_>>(),
@@ -2222,14 +2231,15 @@ mod tests {
         base.build_with(Isa::Baseline, pos, nf, fluid, walls, kernel);
         assert_eq!(base.len(), pairs.len());
         for i in 0..nf {
-            let (bj, bw, bf) = base.row(i);
-            let (j, w, f) = pairs.row(i);
-            assert_eq!(bj, j, "row {i}");
-            let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
-            assert_eq!(bits(bw), bits(w), "W of row {i}");
-            assert_eq!(bits(bf), bits(f), "F of row {i}");
-            let upper = |p: &Pairs| p.chunks[i / ROW_CHUNK].upper_row(i % ROW_CHUNK).0.to_vec();
-            assert_eq!(upper(&base), upper(pairs), "row {i}");
+            let (c, o) = (i / ROW_CHUNK, i % ROW_CHUNK);
+            for part in [RowChunk::upper_row, RowChunk::wall_pairs] {
+                let (bj, bw, bf) = part(&base.chunks[c], o);
+                let (j, w, f) = part(&pairs.chunks[c], o);
+                assert_eq!(bj, j, "row {i}");
+                let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(bw), bits(w), "W of row {i}");
+                assert_eq!(bits(bf), bits(f), "F of row {i}");
+            }
         }
         assert_eq!(base.active, pairs.active);
         assert_eq!(base.wall_start, pairs.wall_start);
@@ -2284,13 +2294,14 @@ mod tests {
         };
         assert!(!ph.viscous());
         let mut fast = vec![[1.0; 3]; nf];
-        let top = non_pressure(&g, &ph, &vel, &vw, (&rho, &inv_rho), &mut fast);
+        let mut sc = Scatter::default();
+        let top = non_pressure(&g, &ph, &vel, &vw, (&rho, &inv_rho), (&mut fast, &mut sc));
         assert_eq!(top, 9.81);
         assert!(fast.iter().all(|a| *a == gravity));
         ph.nu = f64::MIN_POSITIVE;
         assert!(ph.viscous());
         let mut swept = vec![[1.0; 3]; nf];
-        non_pressure(&g, &ph, &vel, &vw, (&rho, &inv_rho), &mut swept);
+        non_pressure(&g, &ph, &vel, &vw, (&rho, &inv_rho), (&mut swept, &mut sc));
         let off = swept
             .iter()
             .zip(&fast)
@@ -2302,13 +2313,14 @@ mod tests {
         );
         // A viscosity that acts moves every particle with neighbours.
         ph.nu = 1e-3;
-        non_pressure(&g, &ph, &vel, &vw, (&rho, &inv_rho), &mut swept);
+        non_pressure(&g, &ph, &vel, &vw, (&rho, &inv_rho), (&mut swept, &mut sc));
         let moved = swept.iter().filter(|a| **a != gravity).count();
         assert!(moved > nf * 9 / 10, "{moved} of {nf} felt the viscosity");
     }
 
-    /// [`scatter_sweep`]'s half sweeps against the full rows summed
-    /// directly: a pair force `(q_i + q_j) F_ij (x_i - x_j)` (antisymmetric)
+    /// [`scatter_sweep`]'s half sweeps against the sums over every
+    /// particle's neighbours (each stored pair seen from both ends, the
+    /// walls' from the fluid's): a pair force `(q_i + q_j) F_ij (x_i - x_j)` (antisymmetric)
     /// with a per-row wall part, and a rate `F_ij (v_i - v_j) . (x_i -
     /// x_j)` (symmetric), on uniform and clustered particles, 3D and 2D
     /// with a periodic axis; the sums the same bit for bit on one thread
@@ -2328,23 +2340,25 @@ mod tests {
             let force = |sc: &mut Scatter| {
                 let walls = |i: usize| {
                     let mut a = [0.0; D];
-                    g.for_part(i, RowChunk::wall_pairs, |j, d, f| {
+                    g.for_walls(i, |j, d, _, f| {
                         for x in 0..D {
                             a[x] += (q[i] + q[j]) * f * d[x];
                         }
                     });
                     (q[i], a)
                 };
-                scatter_sweep::<D, D, true, _>(&g, sc, walls, move |&qi, j, d, f| {
-                    std::array::from_fn(|x| (qi + q[j]) * f * d[x])
+                scatter_sweep(&g, sc, walls, move |&qi, j, d, _, f| {
+                    let c: [f64; D] = std::array::from_fn(|x| (qi + q[j]) * f * d[x]);
+                    (c, c.map(|v| -v))
                 });
                 (0..nf).map(|i| sc.total::<D>(i)).collect::<Vec<_>>()
             };
             let vs: [&[f64]; D] = std::array::from_fn(|k| &vel[k][..]);
             let rate = |sc: &mut Scatter| {
                 let row = |i: usize| (std::array::from_fn::<f64, D, _>(|k| vs[k][i]), [0.0]);
-                scatter_sweep::<D, 1, false, _>(&g, sc, row, move |vi, j, d, f| {
-                    [f * (0..D).map(|k| (vi[k] - vs[k][j]) * d[k]).sum::<f64>()]
+                scatter_sweep(&g, sc, row, move |vi, j, d, _, f| {
+                    let c = f * (0..D).map(|k| (vi[k] - vs[k][j]) * d[k]).sum::<f64>();
+                    ([c], [c])
                 });
                 (0..nf).map(|i| sc.total::<1>(i)[0]).collect::<Vec<_>>()
             };
@@ -2352,16 +2366,32 @@ mod tests {
             let (got_force, got_rate) = (force(&mut sc), rate(&mut sc));
             assert!(sc.tasks.len() > 1, "one task only: nothing crosses tasks");
             let (mut scale_f, mut scale_r, mut off_f, mut off_r) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+            // Every fluid particle's neighbours with their stored `F`.
+            let mut full: Vec<Vec<(usize, f64)>> = vec![Vec::new(); nf];
+            for i in 0..nf {
+                let (ch, o) = (&pairs.chunks[i / ROW_CHUNK], i % ROW_CHUNK);
+                for part in [RowChunk::upper_row, RowChunk::wall_pairs] {
+                    let (cols, _, fs) = part(ch, o);
+                    for (&j, &f) in cols.iter().zip(fs) {
+                        full[i].push((j as usize, f as f64));
+                        if (j as usize) < nf {
+                            full[j as usize].push((i, f as f64));
+                        }
+                    }
+                }
+            }
             for i in 0..nf {
                 let (mut a, mut r) = ([0.0; D], 0.0);
-                g.for_pairs(i, |j, d, _, f| {
+                let xi = g.point(i);
+                for &(j, f) in &full[i] {
+                    let d = fluid.delta(&xi, &g.point(j));
                     for x in 0..D {
                         a[x] += (q[i] + q[j]) * f * d[x];
                     }
                     if j < nf {
                         r += f * (0..D).map(|k| (vel[k][i] - vel[k][j]) * d[k]).sum::<f64>();
                     }
-                });
+                }
                 for x in 0..D {
                     scale_f = scale_f.max(a[x].abs());
                     off_f = off_f.max((got_force[i][x] - a[x]).abs());

@@ -194,7 +194,9 @@ impl<const D: usize> LiquidConfig<D> {
     /// The memory of the neighbour storage for `n_fluid` fluid particles,
     /// each with the neighbours of a particle inside a full lattice
     /// support (an upper bound, for the memory guard): `dfsph`'s rows
-    /// ([`Pairs::ROW_BYTES`] a pair) and the walls' transposed rows
+    /// ([`Pairs::ROW_BYTES`] a pair; each fluid pair stored once, each
+    /// fluid-wall pair once: at most a full support per fluid particle,
+    /// all of it walls at worst) and the walls' transposed rows
     /// ([`Pairs::WALL_ROW_BYTES`]), at most one per pair; `wcsph`'s
     /// neighbour list, an index per neighbour within the 5 % skin (1.16x
     /// the pairs) for the fluid's rows, and the walls' rows (their fluid
@@ -802,7 +804,7 @@ impl<const D: usize> Liquid<D> {
             &self.vel,
             &self.vw,
             (&self.rho, &self.df.inv_rho),
-            &mut self.acc,
+            (&mut self.acc, &mut self.df.scatter),
         );
         self.timings[2] += t0.elapsed().as_secs_f64();
     }
@@ -2570,7 +2572,9 @@ mod tests {
     /// The memory estimate counts the neighbour storage: after a few steps
     /// of a dam break (3D `dfsph`, 2D `wcsph`) the pairs held (dfsph's rows
     /// and the walls', wcsph's list) are within the estimate's pair part,
-    /// which is at most 2.5x them. Before, the estimate left them out: at
+    /// which is at most 3x them (2.5x for dfsph's full rows; its rows keep
+    /// each fluid pair once since the half sweeps, and the bound, a
+    /// support's worth of walls per particle, stayed). Before, the estimate left them out: at
     /// 1e5 fluid particles the dfsph pairs were about twice the rest of
     /// the state.
     #[test]
@@ -2589,8 +2593,8 @@ mod tests {
             );
             assert!(estimate >= held, "{solver}: {estimate} < {held}");
             assert!(
-                estimate as f64 <= 2.5 * held as f64,
-                "{solver}: {estimate} > 2.5 x {held}"
+                estimate as f64 <= 3.0 * held as f64,
+                "{solver}: {estimate} > 3 x {held}"
             );
         }
     }
