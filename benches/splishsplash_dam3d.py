@@ -38,7 +38,7 @@ import pysplishsplash as sph
 from splishsplash_common import models_dir, simulator
 
 
-def scene(dx, dt, boundary, models):
+def scene(dx, dt, boundary, models, viscosity):
     r = 0.5 * dx
     return {
         "Configuration": {
@@ -64,7 +64,11 @@ def scene(dx, dt, boundary, models):
             {
                 "id": "Fluid",
                 "density0": 1000,
-                "viscosityMethod": 0,
+                # 0: none; 1: the standard (explicit) kinematic viscosity,
+                # on the fluid and the boundary alike.
+                "viscosityMethod": 1 if viscosity > 0 else 0,
+                "viscosity": viscosity,
+                "viscosityBoundary": viscosity,
             }
         ],
         "RigidBodies": [
@@ -104,10 +108,14 @@ def main():
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--boundary", type=int, default=0)
+    # Kinematic viscosity (m^2/s) of SPlisHSPlasH's standard viscosity
+    # (Ihmsen et al. 2014), 0 for none; the like-for-like peer of `sph3d`
+    # with `alpha = 0` and `[params] nu` the same.
+    ap.add_argument("--viscosity", type=float, default=0.0)
     args = ap.parse_args()
 
     models = models_dir()
-    base = simulator(scene(args.dx, args.dt, args.boundary, models), "dam3d")
+    base = simulator(scene(args.dx, args.dt, args.boundary, models, args.viscosity), "dam3d")
     # `run` initialises the simulation and steps it to STOP_AT; the
     # callback after each step records the clocks and the iterations.
     total = args.warmup + args.steps
