@@ -1746,7 +1746,7 @@ fn solve<const D: usize>(
         }
         debug_assert!(n[nf..] == v[nf..]);
     }
-    // The walls are at rest ([`density_rate`] leaves their pairs out).
+    // The walls are at rest ([`residual`] leaves their pairs out of the density rate).
     debug_assert!(vel.iter().all(|v| v[nf..].iter().all(|&x| x == 0.0)));
     let mut k = std::mem::take(target.kappa(b));
     let err = warm_start(g, ph, rho, dt, target, &mut k, b, vel);
