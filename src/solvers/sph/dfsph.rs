@@ -439,13 +439,6 @@ struct RowChunk {
 }
 
 impl RowChunk {
-    /// Neighbour indices and `W` of row `o`'s wall pairs.
-    #[inline]
-    fn wall_row(&self, o: usize) -> (&[u32], &[f32]) {
-        let (lo, hi) = (self.fluid_end[o] as usize, self.start[o + 1] as usize);
-        (&self.j[lo..hi], &self.w[lo..hi])
-    }
-
     /// Neighbour indices, `W` and `F` of row `o`'s fluid pairs (`j > i`).
     #[inline]
     fn upper_row(&self, o: usize) -> (&[u32], &[f32], &[f32]) {
@@ -563,7 +556,7 @@ impl Pairs {
             mut f: impl FnMut(usize, f32, usize),
         ) {
             for i in (c * chunk).min(nf)..((c + 1) * chunk).min(nf) {
-                let (cols, ws) = chunks[i / ROW_CHUNK].wall_row(i % ROW_CHUNK);
+                let (cols, ws, _) = chunks[i / ROW_CHUNK].wall_pairs(i % ROW_CHUNK);
                 for (&j, &w) in cols.iter().zip(ws) {
                     f(i, w, j as usize - nf);
                 }
@@ -973,14 +966,22 @@ impl<const D: usize> Geometry<'_, D> {
         self.pairs.rows
     }
 
-    /// `x_i - x_j` from `xi = x_i` (the minimum image where `periodic`):
-    /// three subtractions.
+    /// The positions as plain slices (held in registers by the sweeps:
+    /// their stores cannot alias them).
     #[inline(always)]
-    fn offset(&self, xi: &[f64; D], j: usize, periodic: bool) -> [f64; D] {
+    fn slices(&self) -> [&[f64]; D] {
+        std::array::from_fn(|a| &self.pos[a][..])
+    }
+
+    /// `x_i - x_j` from `xi = x_i` and the positions `xs` (from
+    /// [`Self::slices`]; the minimum image where `periodic`): three
+    /// subtractions.
+    #[inline(always)]
+    fn offset(&self, xs: &[&[f64]; D], xi: &[f64; D], j: usize, periodic: bool) -> [f64; D] {
         if periodic {
-            self.cells.delta(xi, &self.point(j))
+            self.cells.delta(xi, &std::array::from_fn(|a| xs[a][j]))
         } else {
-            std::array::from_fn(|a| xi[a] - at(&self.pos[a], j))
+            std::array::from_fn(|a| xi[a] - at(xs[a], j))
         }
     }
 
@@ -989,13 +990,13 @@ impl<const D: usize> Geometry<'_, D> {
     /// pairs: three subtractions per pair.
     #[inline(always)]
     fn for_walls(&self, i: usize, mut f: impl FnMut(usize, [f64; D], f64, f64)) {
-        let xi = self.point(i);
+        let (xs, xi) = (self.slices(), self.point(i));
         let p = self.pairs;
         let (cols, ws, fs) = p.chunks[i / ROW_CHUNK].wall_pairs(i % ROW_CHUNK);
         let periodic = p.periodic;
         for ((&j, &w), &g) in cols.iter().zip(ws).zip(fs) {
             let j = j as usize;
-            f(j, self.offset(&xi, j, periodic), w as f64, g as f64);
+            f(j, self.offset(&xs, &xi, j, periodic), w as f64, g as f64);
         }
     }
 
@@ -1089,9 +1090,7 @@ fn scatter_sweep<const D: usize, const K: usize, R>(
         sc.sums.resize_with(n_tasks, Vec::new);
     }
     sc.sums.truncate(n_tasks);
-    // Plain slices in registers: the stores below cannot alias them.
-    let xs: [&[f64]; D] = std::array::from_fn(|a| &g.pos[a][..]);
-    let periodic = p.periodic;
+    let (xs, periodic) = (g.slices(), p.periodic);
     sc.sums
         .par_iter_mut()
         .zip(sc.tasks.par_iter())
@@ -1105,11 +1104,7 @@ fn scatter_sweep<const D: usize, const K: usize, R>(
                 let (cols, ws, fs) = p.chunks[i / ROW_CHUNK].upper_row(i % ROW_CHUNK);
                 for ((&j, &w), &f) in cols.iter().zip(ws).zip(fs) {
                     let j = j as usize;
-                    let d = if periodic {
-                        g.cells.delta(&xi, &g.point(j))
-                    } else {
-                        std::array::from_fn(|k| xi[k] - at(xs[k], j))
-                    };
+                    let d = g.offset(&xs, &xi, j, periodic);
                     let (ci, cj) = term(&ctx, j, d, w as f64, f as f64);
                     let o = (j - lo) * K;
                     debug_assert!(o + K <= sums.len());
@@ -1848,32 +1843,37 @@ pub fn non_pressure<const D: usize>(
         return ph.g.iter().map(|x| x * x).sum::<f64>().sqrt();
     }
     let vs: [&[f64]; D] = std::array::from_fn(|k| &vel[k][..]);
+    let wv: [&[f64]; D] = std::array::from_fn(|k| &vw[k][..]);
+    // The acceleration of `i` by `j`, from the laminar relative velocity
+    // `vij` and the artificial viscosity's `vdx = v_ij . x_ij`.
+    let pair =
+        move |(ri, inv_ri): (f64, f64), j: usize, d: [f64; D], f: f64, vij: [f64; D], vdx: f64| {
+            let visc = c_visc * (inv_ri + at(inv_rho, j)) * f;
+            let r2: f64 = d.iter().map(|x| x * x).sum();
+            let av = c_av * vdx.min(0.0) * f / ((r2 + eps) * (ri + at(rho, j)));
+            std::array::from_fn::<f64, D, _>(|k| av * d[k] + visc * vij[k])
+        };
     let row = |i: usize| {
         let vi: [f64; D] = std::array::from_fn(|a| vs[a][i]);
-        let (ri, inv_ri) = (rho[i], inv_rho[i]);
+        let own = (rho[i], inv_rho[i]);
         let mut a = [0.0; D];
         g.for_walls(i, |j, d, _, f| {
             // A wall: at rest in the artificial viscosity, its no-slip
             // velocity in the laminar one.
             let vdx: f64 = (0..D).map(|k| vi[k] * d[k]).sum();
-            let vij: [f64; D] = std::array::from_fn(|k| vi[k] - at(&vw[k], j));
-            let visc = c_visc * (inv_ri + at(inv_rho, j)) * f;
-            let r2: f64 = d.iter().map(|x| x * x).sum();
-            let av = c_av * vdx.min(0.0) * f / ((r2 + eps) * (ri + at(rho, j)));
+            let vij: [f64; D] = std::array::from_fn(|k| vi[k] - at(wv[k], j));
+            let c = pair(own, j, d, f, vij, vdx);
             for k in 0..D {
-                a[k] += av * d[k] + visc * vij[k];
+                a[k] += c[k];
             }
         });
-        ((vi, ri, inv_ri), a)
+        ((vi, own), a)
     };
     // The pair's force on `j` is minus that on `i`.
-    scatter_sweep(g, sc, row, move |&(vi, ri, inv_ri), j, d, _, f| {
+    scatter_sweep(g, sc, row, move |&(vi, own), j, d, _, f| {
         let vij: [f64; D] = std::array::from_fn(|k| vi[k] - at(vs[k], j));
         let vdx: f64 = (0..D).map(|k| vij[k] * d[k]).sum();
-        let visc = c_visc * (inv_ri + at(inv_rho, j)) * f;
-        let r2: f64 = d.iter().map(|x| x * x).sum();
-        let av = c_av * vdx.min(0.0) * f / ((r2 + eps) * (ri + at(rho, j)));
-        let c: [f64; D] = std::array::from_fn(|k| av * d[k] + visc * vij[k]);
+        let c = pair(own, j, d, f, vij, vdx);
         (c, c.map(|v| -v))
     });
     let sc = &*sc;
