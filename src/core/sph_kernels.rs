@@ -408,6 +408,53 @@ impl FixedKernel {
         debug_assert!(w.len() == r2.len() && f.len() == r2.len());
         with_shape!(self.kind, S => each::<S>(self, r2, w, f))
     }
+
+    /// [`FixedKernel::w_and_grad_squared`] and the gradients `grad W = F
+    /// d` of the offsets `d` (per axis, as long as `r2`), rounded once to
+    /// single precision into `g`: one loop per shape, without a branch.
+    /// About 18 flops, a square root and a division per entry.
+    #[inline(always)]
+    pub fn w_and_gradient<const D: usize>(
+        &self,
+        r2: &[f64],
+        d: [&[f64]; D],
+        w: &mut [f32],
+        f: &mut [f32],
+        g: [&mut [f32]; D],
+    ) {
+        #[inline(always)]
+        fn each<S: KernelShape, const D: usize>(
+            k: &FixedKernel,
+            r2: &[f64],
+            d: [&[f64]; D],
+            w: &mut [f32],
+            f: &mut [f32],
+            g: [&mut [f32]; D],
+        ) {
+            let (inv_h, dim, eps) = (k.inv_h, k.dim, 1e-12 * k.h);
+            let (norm, norm_g) = (k.norm, k.norm * k.inv_h);
+            let n = r2.len();
+            let (w, f) = (&mut w[..n], &mut f[..n]);
+            let d: [&[f64]; D] = std::array::from_fn(|a| &d[a][..n]);
+            let g = g.map(|g| &mut g[..n]);
+            for t in 0..n {
+                let r = r2[t].sqrt();
+                let q = r * inv_h;
+                let inv_r = if r > eps { 1.0 / r } else { 0.0 };
+                w[t] = (norm * S::f(q, dim)) as f32;
+                let ft = norm_g * S::df(q, dim) * inv_r;
+                f[t] = ft as f32;
+                for a in 0..D {
+                    g[a][t] = (ft * d[a][t]) as f32;
+                }
+            }
+        }
+        debug_assert!(w.len() == r2.len() && f.len() == r2.len());
+        debug_assert!(
+            d.iter().all(|d| d.len() == r2.len()) && g.iter().all(|g| g.len() == r2.len())
+        );
+        with_shape!(self.kind, S => each::<S, D>(self, r2, d, w, f, g))
+    }
 }
 
 #[cfg(test)]
@@ -629,6 +676,39 @@ mod tests {
                         w[t],
                         f[t]
                     );
+                }
+                // With the gradients of offsets along each axis: the same
+                // `W` and `F` bit for bit, and `F d` rounded once.
+                let d: Vec<[f64; 3]> = r2
+                    .iter()
+                    .enumerate()
+                    .map(|(t, r2)| {
+                        let (c, s) = (t as f64 * 0.7).sin_cos();
+                        let r = r2.sqrt();
+                        [r * c * 0.6, r * s * 0.6, r * 0.8]
+                    })
+                    .collect();
+                let axis = |a: usize| d.iter().map(|d| d[a]).collect::<Vec<f64>>();
+                let (d0, d1, d2) = (axis(0), axis(1), axis(2));
+                let (mut w2, mut f2) = (vec![0.0f32; r2.len()], vec![0.0f32; r2.len()]);
+                let mut g: [Vec<f32>; 3] = std::array::from_fn(|_| vec![0.0f32; r2.len()]);
+                let [g0, g1, g2] = &mut g;
+                k.w_and_gradient::<3>(&r2, [&d0, &d1, &d2], &mut w2, &mut f2, [g0, g1, g2]);
+                assert_eq!(w, w2, "{} {dim}D: W", kind.name());
+                assert_eq!(f, f2, "{} {dim}D: F", kind.name());
+                for (t, &r2) in r2.iter().enumerate() {
+                    let ef = k.w_and_grad(r2.sqrt()).1;
+                    for a in 0..3 {
+                        let want = ef * d[t][a];
+                        let tol = 0.5 * f64::from(f32::EPSILON) * want.abs()
+                            + 1e-12 * ef.abs() * r2.sqrt();
+                        assert!(
+                            (f64::from(g[a][t]) - want).abs() <= tol,
+                            "{} {dim}D r^2 = {r2}: grad W {} against {want}",
+                            kind.name(),
+                            g[a][t]
+                        );
+                    }
                 }
             }
         }

@@ -364,18 +364,22 @@ impl<const D: usize> Physics<D> {
 /// once per step straight from the cell lists ([`Pairs::build`]) and read
 /// by every sweep of the step (densities, both solves' iterations,
 /// forces): the square root and the kernel polynomial are evaluated once
-/// per pair and step instead of once per pair and sweep. Storing the
-/// gradient vectors too (24 more bytes per pair in 3D) was measured
-/// slower than recomputing `x_i - x_j` from the (cell-sorted, local)
-/// positions: the sweeps are bound by memory traffic. `W` and `F` are
+/// per pair and step instead of once per pair and sweep. `W` and `F` are
 /// kept in single precision (rounded once from the double-precision
-/// kernel, 2^-24 relative; the sums stay in double): 12 bytes per pair
-/// instead of 20, 8 of them read by each solver sweep instead of 12. The
-/// tests' results barely moved (3D dam break front 1.284 at t = 0.2 and
-/// 2D front 6.8 % off, as before; 2D tank 66.5 density iterations per
-/// step against 66.6). On the 3D dam break the medians of five
-/// alternating runs were 7 %, 3.5 % and 0.2 % faster at 1e4, 5e4 and 1e5
-/// fluid particles, within the machine's noise (runs spread by 10-40 %).
+/// kernel, 2^-24 relative; the sums stay in double): the tests' results
+/// barely moved (3D dam break front 1.284 at t = 0.2 and 2D front 6.8 %
+/// off, as before; 2D tank 66.5 density iterations per step against
+/// 66.6), and on the 3D dam break the medians of five alternating runs
+/// were 7 %, 3.5 % and 0.2 % faster at 1e4, 5e4 and 1e5 fluid particles.
+/// The gradient `grad W_ij` is stored too, in single precision (rounded
+/// once from `F_ij (x_i - x_j)` in double): the pressure update, the
+/// density rate and the densities read it (16 bytes per pair in 3D)
+/// instead of gathering `x_j` and subtracting. Their sweeps took 11-12 %
+/// less time and the build about 22 % more (the 12 more bytes a pair it
+/// writes), 4 % (like-for-like scene, five alternating runs) and 7 %
+/// (default, three) less per step at 1e4 fluid particles on 2 threads.
+/// (In double precision, before the half sweeps, stored gradient vectors
+/// were slower than the gathers.) 24 bytes per pair in 3D, 20 in 2D.
 ///
 /// Layout: the fluid is the first `n_fluid` particles, cell-sorted every
 /// step; the walls follow, cell-sorted once (they are static). Only the
@@ -393,6 +397,8 @@ impl<const D: usize> Physics<D> {
 pub struct Pairs {
     /// Number of rows (the fluid).
     rows: usize,
+    /// Dimensions of the gradients.
+    dim: usize,
     /// Whether the cells have a periodic axis (minimum-image distances).
     periodic: bool,
     /// The rows, [`ROW_CHUNK`] per chunk (kept between steps).
@@ -424,6 +430,9 @@ struct RowChunk {
     j: Vec<u32>,
     w: Vec<f32>,
     f: Vec<f32>,
+    /// `grad W_ij = F_ij (x_i - x_j)` of each pair, per axis (the first
+    /// `D`).
+    g: [Vec<f32>; 3],
     /// The candidate runs of the current cell.
     runs: Vec<(u32, u32)>,
     /// The current cell's candidates, gathered from its runs: index and
@@ -436,11 +445,13 @@ struct RowChunk {
     /// distance).
     kept_j: Vec<u32>,
     kept_r: Vec<f64>,
+    /// Their offsets `x_i - x_j` (the first `D` axes).
+    kept_d: [Vec<f64>; 3],
 }
 
 impl RowChunk {
     /// Neighbour indices, `W` and `F` of row `o`'s fluid pairs (`j > i`).
-    #[inline]
+    #[cfg(test)]
     fn upper_row(&self, o: usize) -> (&[u32], &[f32], &[f32]) {
         let (lo, hi) = (self.start[o] as usize, self.fluid_end[o] as usize);
         (&self.j[lo..hi], &self.w[lo..hi], &self.f[lo..hi])
@@ -451,6 +462,36 @@ impl RowChunk {
     fn wall_pairs(&self, o: usize) -> (&[u32], &[f32], &[f32]) {
         let (lo, hi) = (self.fluid_end[o] as usize, self.start[o + 1] as usize);
         (&self.j[lo..hi], &self.w[lo..hi], &self.f[lo..hi])
+    }
+
+    /// The pairs `lo..hi` of the chunk, each with its stored `grad W`:
+    /// `f(j, W, F, grad W)`.
+    #[inline(always)]
+    fn for_pairs<const D: usize>(
+        &self,
+        (lo, hi): (usize, usize),
+        mut f: impl FnMut(usize, f64, f64, [f64; D]),
+    ) {
+        let (js, ws, fs) = (&self.j[lo..hi], &self.w[lo..hi], &self.f[lo..hi]);
+        let gs: [&[f32]; D] = std::array::from_fn(|a| &self.g[a][lo..hi]);
+        for (t, ((&j, &w), &fv)) in js.iter().zip(ws).zip(fs).enumerate() {
+            // SAFETY: every axis's gradients span the chunk's pairs
+            // (written with them by the build), so `t` is in bounds.
+            let g = std::array::from_fn(|a| unsafe { *gs[a].get_unchecked(t) } as f64);
+            f(j as usize, w as f64, fv as f64, g);
+        }
+    }
+
+    /// The range of row `o`'s fluid pairs (`j > i`) in the chunk.
+    #[inline(always)]
+    fn upper_range(&self, o: usize) -> (usize, usize) {
+        (self.start[o] as usize, self.fluid_end[o] as usize)
+    }
+
+    /// The range of row `o`'s wall pairs in the chunk.
+    #[inline(always)]
+    fn wall_range(&self, o: usize) -> (usize, usize) {
+        (self.fluid_end[o] as usize, self.start[o + 1] as usize)
     }
 }
 
@@ -470,8 +511,8 @@ impl Pairs {
     /// are cell-sorted in `fluid` (adopted order), the walls
     /// `n_fluid..` in `walls` (same grid, adopted order, indices relative
     /// to `n_fluid`). Keeps the candidates with `r_ij` inside the support
-    /// of `kernel` and stores `W_ij` and the gradient factor `F_ij`
-    /// (`grad W_ij = F_ij (x_i - x_j)`); then transposes the fluid-wall
+    /// of `kernel` and stores `W_ij`, the gradient factor `F_ij` and the
+    /// gradient `grad W_ij = F_ij (x_i - x_j)`; then transposes the fluid-wall
     /// pairs into the active walls' rows. Per cell (cells as wide as the
     /// support, reach 1), its candidates are gathered once into
     /// contiguous arrays, trimmed to those within the support of the box
@@ -480,9 +521,9 @@ impl Pairs {
     /// squared distances (5 flops each) that sets a bit per candidate
     /// inside the support, then a loop over the set bits keeps them (one
     /// branch per kept pair, none per candidate), then one vectorised
-    /// kernel loop ([`FixedKernel::w_and_grad_squared`]: a square root and
-    /// a division per pair) into the task's own chunk of rows (12 bytes
-    /// per pair), and a counting sort of the fluid-wall pairs (O(pairs +
+    /// kernel loop ([`FixedKernel::w_and_gradient`]: a square root and
+    /// a division per pair) into the task's own chunk of rows (24 bytes
+    /// per pair in 3D), and a counting sort of the fluid-wall pairs (O(pairs +
     /// walls)). No allocation once sized. On the 3D dam break at 1e4
     /// fluid particles (2 threads, one run) this build took 2.1 ms for
     /// 2.9e5 pairs (cubic spline, h/dx = 1.0), against 2.3 ms with the
@@ -516,6 +557,7 @@ impl Pairs {
         let nf = n_fluid;
         let np = pos[0].len();
         self.rows = nf;
+        self.dim = D;
         self.periodic = fluid.any_periodic();
         let n_chunks = nf.div_ceil(ROW_CHUNK);
         if self.chunks.len() < n_chunks {
@@ -621,10 +663,13 @@ impl Pairs {
         }
         let n_chunks = self.rows.div_ceil(ROW_CHUNK);
         self.chunks[..n_chunks].par_iter_mut().for_each(|c| {
-            for ((&j, w), f) in c.j.iter().zip(c.w.iter_mut()).zip(c.f.iter_mut()) {
+            for (t, &j) in c.j.iter().enumerate() {
                 if j as usize >= nf && dry[j as usize] {
-                    *w = 0.0;
-                    *f = 0.0;
+                    c.w[t] = 0.0;
+                    c.f[t] = 0.0;
+                    for g in c.g.iter_mut().filter(|g| !g.is_empty()) {
+                        g[t] = 0.0;
+                    }
                 }
             }
         });
@@ -646,14 +691,18 @@ impl Pairs {
         self.total == 0
     }
 
-    /// Bytes of one entry of the fluid's rows (index, `W`, `F`).
-    pub const ROW_BYTES: u64 = (size_of::<u32>() + 2 * size_of::<f32>()) as u64;
+    /// Bytes of one entry of the fluid's rows in `dim` dimensions (index,
+    /// `W`, `F`, `grad W`).
+    pub const fn row_bytes(dim: usize) -> u64 {
+        (size_of::<u32>() + (2 + dim) * size_of::<f32>()) as u64
+    }
     /// Bytes of one entry of the walls' rows (fluid index, `W`).
     pub const WALL_ROW_BYTES: u64 = (size_of::<u32>() + size_of::<f32>()) as u64;
 
     /// Bytes held by the rows of the pairs and of the active walls.
     pub fn held_bytes(&self) -> u64 {
-        Self::ROW_BYTES * self.total as u64 + Self::WALL_ROW_BYTES * self.wall_j.len() as u64
+        Self::row_bytes(self.dim) * self.total as u64
+            + Self::WALL_ROW_BYTES * self.wall_j.len() as u64
     }
 
     /// Number of active walls (with fluid neighbours).
@@ -698,20 +747,23 @@ impl<const D: usize> IsaKernel for BuildRows<'_, D> {
             j: cols,
             w: ws,
             f: fs,
+            g: gs,
             runs,
             cand_j,
             cand_x,
             r2,
             kept_j,
             kept_r,
+            kept_d,
         } = ch;
         start.clear();
         start.push(0);
         fluid_end.clear();
         *max_fluid = 0;
+        // `W`, `F` and the gradients keep their length from the last build
+        // (grown where short, cut at the end): written once, not zeroed
+        // first.
         cols.clear();
-        ws.clear();
-        fs.clear();
         let (mut last, mut n) = (usize::MAX, 0);
         for i in c * ROW_CHUNK..((c + 1) * ROW_CHUNK).min(nf) {
             let cell = fluid.sorted_cell(i);
@@ -730,6 +782,7 @@ impl<const D: usize> IsaKernel for BuildRows<'_, D> {
                     r2.resize(n, 0.0);
                     kept_j.resize(n, 0);
                     kept_r.resize(n, 0.0);
+                    kept_d[..D].iter_mut().for_each(|x| x.resize(n, 0.0));
                 }
                 n = if fast {
                     gather_near_box(i, cell, (fluid, nf), pos, runs, rr, cand_j, cand_x)
@@ -779,6 +832,11 @@ impl<const D: usize> IsaKernel for BuildRows<'_, D> {
                     if j as usize != i {
                         kept_j[k] = j;
                         kept_r[k] = rs[t];
+                        if fast {
+                            for a in 0..D {
+                                kept_d[a][k] = p[a] - cand_x[a][base + t];
+                            }
+                        }
                         k += 1;
                     }
                 }
@@ -790,6 +848,13 @@ impl<const D: usize> IsaKernel for BuildRows<'_, D> {
             let fluid = kept_j[..k].partition_point(|&j| (j as usize) < nf);
             if !fast {
                 sort_by_index(&mut kept_j[..fluid], &mut kept_r[..fluid]);
+                for (t, &j) in kept_j[..k].iter().enumerate() {
+                    let q = std::array::from_fn(|a| pos[a][j as usize]);
+                    let d = input.fluid.delta(&p, &q);
+                    for a in 0..D {
+                        kept_d[a][t] = d[a];
+                    }
+                }
             }
             debug_assert!(kept_j[..fluid].windows(2).all(|w| w[0] < w[1]));
             // Each fluid pair once, in the row of its lower index.
@@ -800,10 +865,25 @@ impl<const D: usize> IsaKernel for BuildRows<'_, D> {
             fluid_end.push((at + fluid - below) as u32);
             let kept = below..k;
             cols.extend_from_slice(&kept_j[kept.clone()]);
-            ws.resize(at + kept.len(), 0.0);
-            fs.resize(at + kept.len(), 0.0);
-            kernel.w_and_grad_squared(&kept_r[kept], &mut ws[at..], &mut fs[at..]);
-            start.push(cols.len() as u32);
+            let end = cols.len();
+            if ws.len() < end {
+                for v in [&mut *ws, &mut *fs].into_iter().chain(&mut gs[..D]) {
+                    v.resize(end, 0.0);
+                }
+            }
+            let mut gr = gs.iter_mut().map(|g| &mut g[at..end]);
+            kernel.w_and_gradient::<D>(
+                &kept_r[kept.clone()],
+                std::array::from_fn(|a| &kept_d[a][kept.clone()]),
+                &mut ws[at..end],
+                &mut fs[at..end],
+                std::array::from_fn(|_| gr.next().unwrap()),
+            );
+            start.push(end as u32);
+        }
+        let end = cols.len();
+        for v in [&mut *ws, &mut *fs].into_iter().chain(&mut gs[..D]) {
+            v.truncate(end);
         }
     }
 }
@@ -985,19 +1065,19 @@ impl<const D: usize> Geometry<'_, D> {
         }
     }
 
-    /// Calls `f(b, x_i - x_b, W_ib, F_ib)` for the wall neighbours `b` of
-    /// fluid particle `i` (`grad W_ib = F_ib (x_i - x_b)`), from the stored
-    /// pairs: three subtractions per pair.
+    /// Calls `f(b, x_i - x_b, W_ib, F_ib, grad W_ib)` for the wall
+    /// neighbours `b` of fluid particle `i` (`grad W_ib = F_ib (x_i -
+    /// x_b)`, stored), from the stored pairs: three subtractions per pair
+    /// (none where `f` reads the stored gradient only).
     #[inline(always)]
-    fn for_walls(&self, i: usize, mut f: impl FnMut(usize, [f64; D], f64, f64)) {
+    fn for_walls(&self, i: usize, mut f: impl FnMut(usize, [f64; D], f64, f64, [f64; D])) {
         let (xs, xi) = (self.slices(), self.point(i));
         let p = self.pairs;
-        let (cols, ws, fs) = p.chunks[i / ROW_CHUNK].wall_pairs(i % ROW_CHUNK);
+        let ch = &p.chunks[i / ROW_CHUNK];
         let periodic = p.periodic;
-        for ((&j, &w), &g) in cols.iter().zip(ws).zip(fs) {
-            let j = j as usize;
-            f(j, self.offset(&xs, &xi, j, periodic), w as f64, g as f64);
-        }
+        ch.for_pairs(ch.wall_range(i % ROW_CHUNK), |j, w, fv, grad| {
+            f(j, self.offset(&xs, &xi, j, periodic), w, fv, grad);
+        });
     }
 
     /// Calls `f(b, row)` in parallel for every active wall `b`, `row` its
@@ -1053,10 +1133,11 @@ impl Scatter {
 /// fluid particle `i` the `K` sums `row(i).1 + sum_{j fluid} t(i, j)`
 /// into `sc` (read them with [`Scatter::total`]). `row(i)` gives the
 /// row's context (passed to `term`, e.g. `v_i`) and its other sums (e.g.
-/// over its walls); `term` gets `j`, `x_i - x_j`, `W_ij` and `F_ij` of a
-/// pair `i < j` and returns `(t(i, j), t(j, i))` (for a pair force `t(j,
+/// over its walls); `term` gets `j`, `x_i - x_j`, `W_ij`, `F_ij` and the
+/// stored `grad W_ij` of a pair `i < j` (`x_i - x_j` is not computed
+/// where `term` does not read it) and returns `(t(i, j), t(j, i))` (for a pair force `t(j,
 /// i) = -t(i, j)`, for a density rate the same). Each fluid pair is
-/// stored once, in the row of its lower index ([`RowChunk::upper_row`]),
+/// stored once, in the row of its lower index ([`RowChunk::upper_range`]),
 /// visited once and added to both rows: the
 /// rows are cut into at most [`SCATTER_TASKS`] tasks of whole chunks, each
 /// adding into a buffer of its own that covers its rows and the rows past
@@ -1068,7 +1149,7 @@ fn scatter_sweep<const D: usize, const K: usize, R>(
     g: &Geometry<D>,
     sc: &mut Scatter,
     row: impl Fn(usize) -> (R, [f64; K]) + Sync,
-    term: impl Fn(&R, usize, [f64; D], f64, f64) -> ([f64; K], [f64; K]) + Sync,
+    term: impl Fn(&R, usize, [f64; D], f64, f64, [f64; D]) -> ([f64; K], [f64; K]) + Sync,
 ) {
     let p = g.pairs;
     let nf = p.rows;
@@ -1101,11 +1182,12 @@ fn scatter_sweep<const D: usize, const K: usize, R>(
             for i in lo..hi {
                 let (ctx, mut a) = row(i);
                 let xi: [f64; D] = std::array::from_fn(|k| xs[k][i]);
-                let (cols, ws, fs) = p.chunks[i / ROW_CHUNK].upper_row(i % ROW_CHUNK);
-                for ((&j, &w), &f) in cols.iter().zip(ws).zip(fs) {
-                    let j = j as usize;
+                let ch = &p.chunks[i / ROW_CHUNK];
+                ch.for_pairs(ch.upper_range(i % ROW_CHUNK), |j, w, f, grad| {
+                    // Unused by a term that reads the stored gradient
+                    // only (the loads then go).
                     let d = g.offset(&xs, &xi, j, periodic);
-                    let (ci, cj) = term(&ctx, j, d, w as f64, f as f64);
+                    let (ci, cj) = term(&ctx, j, d, w, f, grad);
                     let o = (j - lo) * K;
                     debug_assert!(o + K <= sums.len());
                     for k in 0..K {
@@ -1114,7 +1196,7 @@ fn scatter_sweep<const D: usize, const K: usize, R>(
                         // task's largest neighbour index), so in bounds.
                         unsafe { *sums.get_unchecked_mut(o + k) += cj[k] };
                     }
-                }
+                });
                 for (k, v) in a.iter().enumerate() {
                     sums[(i - lo) * K + k] += v;
                 }
@@ -1249,10 +1331,10 @@ pub fn densities_and_factors<const D: usize>(
         g,
         &mut b.scatter,
         |_| ((), [0.0; DENSITY_SUMS]),
-        |_, _, d, w, f| {
+        |_, _, _, w, _, grad| {
             let mut ci = [w, f64::from(u8::from(w > 0.0)), 0.0, 0.0, 0.0, 0.0];
             for k in 0..D {
-                ci[3 + k] = m * f * d[k];
+                ci[3 + k] = m * grad[k];
                 ci[2] += ci[3 + k] * ci[3 + k];
             }
             let mut cj = ci;
@@ -1278,13 +1360,13 @@ pub fn densities_and_factors<const D: usize>(
             let sq = t[2];
             let mut grad: [f64; D] = std::array::from_fn(|k| t[3 + k]);
             let mut gw = [0.0; D];
-            g.for_walls(i, |_, d, w, f| {
+            g.for_walls(i, |_, _, w, _, gr| {
                 sum_w += w;
                 // A dry wall's pairs are zeroed ([`Pairs::drop_walls`]).
                 count += usize::from(w > 0.0);
                 for k in 0..D {
-                    grad[k] += m * f * d[k];
-                    gw[k] += f * d[k];
+                    grad[k] += m * gr[k];
+                    gw[k] += gr[k];
                 }
             });
             for (out, v) in wall_gradient.iter().zip(gw) {
@@ -1383,7 +1465,7 @@ fn extrapolated_k<const D: usize>(
 /// `kr` in `k / rho` units for every particle (the walls' `kw_b / rho0`):
 /// the symmetric pressure force of the fluid's and walls' `k` (totals or
 /// increments). One half sweep over the fluid's pairs ([`scatter_sweep`],
-/// about 10 flops per pair), the walls' pairs from the fluid's rows, then
+/// about 7 flops per pair on the stored gradients), the walls' pairs from the fluid's rows, then
 /// a pass that adds the velocity update; the velocity buffers are swapped.
 fn apply_pressure<const D: usize>(
     g: &Geometry<D>,
@@ -1398,18 +1480,18 @@ fn apply_pressure<const D: usize>(
     let walls = |i: usize| {
         let ki = kr[i];
         let mut a = [0.0; D];
-        g.for_walls(i, |j, d, _, f| {
-            let s = (ki + at(kr, j)) * f;
+        g.for_walls(i, |j, _, _, _, grad| {
+            let s = ki + at(kr, j);
             for x in 0..D {
-                a[x] += s * d[x];
+                a[x] += s * grad[x];
             }
         });
         (ki, a)
     };
     // The pair's force on `j` is minus that on `i`.
-    scatter_sweep(g, sc, walls, move |&ki, j, d, _, f| {
-        let s = (ki + at(kr, j)) * f;
-        let c: [f64; D] = std::array::from_fn(|x| s * d[x]);
+    scatter_sweep(g, sc, walls, move |&ki, j, _, _, _, grad| {
+        let s = ki + at(kr, j);
+        let c: [f64; D] = std::array::from_fn(|x| s * grad[x]);
         (c, c.map(|v| -v))
     });
     let sc = &*sc;
@@ -1463,7 +1545,7 @@ impl Target {
 /// `max(e_i, 0)`, or `|e_i|` where `kappa_i > 0` or `e_i > 0`; `|e_i|`
 /// everywhere otherwise), over `rho0`. `Drho_i/Dt = sum_j m (v_i - v_j)
 /// . grad W_ij`: one half sweep over the fluid's pairs ([`scatter_sweep`],
-/// about 12 flops per pair); the walls, at rest, add `m v_i .
+/// about 6 flops per pair on the stored gradients); the walls, at rest, add `m v_i .
 /// Buffers::wall_gradient` (`D` products) without a visit of their pairs
 /// (7-9 % of the pairs on the 3D dam break at 1e4 fluid particles, where
 /// a step took 2-4 % less time, eight and six alternating runs); then a
@@ -1491,12 +1573,12 @@ fn residual<const D: usize>(
     };
     // Symmetric: the pair adds the same to both rates.
     let vs: [&[f64]; D] = std::array::from_fn(|k| &vel[k][..]);
-    scatter_sweep(g, sc, walls, move |vi, j, d, _, f| {
+    scatter_sweep(g, sc, walls, move |vi, j, _, _, _, grad| {
         let mut dot = 0.0;
         for k in 0..D {
-            dot += (vi[k] - at(vs[k], j)) * d[k];
+            dot += (vi[k] - at(vs[k], j)) * grad[k];
         }
-        ([dot * f], [dot * f])
+        ([dot], [dot])
     });
     let sc = &*sc;
     partial.resize(nf.div_ceil(SUM_BLOCK), 0.0);
@@ -1857,7 +1939,7 @@ pub fn non_pressure<const D: usize>(
         let vi: [f64; D] = std::array::from_fn(|a| vs[a][i]);
         let own = (rho[i], inv_rho[i]);
         let mut a = [0.0; D];
-        g.for_walls(i, |j, d, _, f| {
+        g.for_walls(i, |j, d, _, f, _| {
             // A wall: at rest in the artificial viscosity, its no-slip
             // velocity in the laminar one.
             let vdx: f64 = (0..D).map(|k| vi[k] * d[k]).sum();
@@ -1870,7 +1952,7 @@ pub fn non_pressure<const D: usize>(
         ((vi, own), a)
     };
     // The pair's force on `j` is minus that on `i`.
-    scatter_sweep(g, sc, row, move |&(vi, own), j, d, _, f| {
+    scatter_sweep(g, sc, row, move |&(vi, own), j, d, _, f, _| {
         let vij: [f64; D] = std::array::from_fn(|k| vi[k] - at(vs[k], j));
         let vdx: f64 = (0..D).map(|k| vij[k] * d[k]).sum();
         let c = pair(own, j, d, f, vij, vdx);
@@ -1921,7 +2003,7 @@ pub fn reported_pressure<const D: usize>(g: &Geometry<D>, raw: &[f64]) -> Vec<f6
         g,
         &mut sc,
         |i| (raw[i], [0.0; 20]),
-        |&pi, j, d, w, _| {
+        |&pi, j, d, w, _, _| {
             let mut e = [1.0, 0.0, 0.0, 0.0];
             for a in 0..D {
                 e[a + 1] = -d[a] * inv_h;
@@ -2139,17 +2221,18 @@ mod tests {
         let mut pairs = Pairs::default();
         pairs.build(&pos, nf, &fluid, &walls, kernel);
         let point = |i: usize| -> [f64; D] { std::array::from_fn(|a| pos[a][i]) };
-        let dist = |i: usize, j: usize| -> f64 {
+        let offset = |i: usize, j: usize| -> [f64; D] {
             let (p, q) = (point(i), point(j));
-            (0..D)
-                .map(|a| {
-                    let d = p[a] - q[a];
-                    let d = if periodic[a] { d - d.round() } else { d };
-                    d * d
-                })
-                .sum::<f64>()
-                .sqrt()
+            std::array::from_fn(|a| {
+                let d = p[a] - q[a];
+                if periodic[a] {
+                    d - d.round()
+                } else {
+                    d
+                }
+            })
         };
+        let dist = |i: usize, j: usize| offset(i, j).iter().map(|d| d * d).sum::<f64>().sqrt();
         let mut total = 0;
         let mut wall_rows: Vec<Vec<(u32, f32)>> = vec![Vec::new(); nw];
         for i in 0..nf {
@@ -2191,6 +2274,19 @@ mod tests {
                 if j >= nf {
                     wall_rows[j - nf].push((i as u32, w));
                 }
+            }
+            // The stored gradients: `F (x_i - x_j)` (minimum image),
+            // rounded once to single precision.
+            for range in [ch.upper_range(o), ch.wall_range(o)] {
+                ch.for_pairs::<D>(range, |j, _, _, grad| {
+                    let (d, f0) = (offset(i, j), kernel.w_and_grad(dist(i, j)).1);
+                    let norm = f0.abs() * d.iter().map(|x| x * x).sum::<f64>().sqrt();
+                    for a in 0..D {
+                        let want = f0 * d[a];
+                        let tol = 0.5 * f32::EPSILON as f64 * want.abs() + 1e-12 * norm;
+                        assert!((grad[a] - want).abs() <= tol, "grad W of ({i}, {j})");
+                    }
+                });
             }
             total += want.len();
         }
@@ -2239,6 +2335,12 @@ mod tests {
                 let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
                 assert_eq!(bits(bw), bits(w), "W of row {i}");
                 assert_eq!(bits(bf), bits(f), "F of row {i}");
+            }
+        }
+        for (b, c) in base.chunks.iter().zip(&pairs.chunks) {
+            let bits = |x: &[f32]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            for a in 0..D {
+                assert_eq!(bits(&b.g[a]), bits(&c.g[a]), "gradients");
             }
         }
         assert_eq!(base.active, pairs.active);
@@ -2340,14 +2442,14 @@ mod tests {
             let force = |sc: &mut Scatter| {
                 let walls = |i: usize| {
                     let mut a = [0.0; D];
-                    g.for_walls(i, |j, d, _, f| {
+                    g.for_walls(i, |j, d, _, f, _| {
                         for x in 0..D {
                             a[x] += (q[i] + q[j]) * f * d[x];
                         }
                     });
                     (q[i], a)
                 };
-                scatter_sweep(&g, sc, walls, move |&qi, j, d, _, f| {
+                scatter_sweep(&g, sc, walls, move |&qi, j, d, _, f, _| {
                     let c: [f64; D] = std::array::from_fn(|x| (qi + q[j]) * f * d[x]);
                     (c, c.map(|v| -v))
                 });
@@ -2356,7 +2458,7 @@ mod tests {
             let vs: [&[f64]; D] = std::array::from_fn(|k| &vel[k][..]);
             let rate = |sc: &mut Scatter| {
                 let row = |i: usize| (std::array::from_fn::<f64, D, _>(|k| vs[k][i]), [0.0]);
-                scatter_sweep(&g, sc, row, move |vi, j, d, _, f| {
+                scatter_sweep(&g, sc, row, move |vi, j, d, _, f, _| {
                     let c = f * (0..D).map(|k| (vi[k] - vs[k][j]) * d[k]).sum::<f64>();
                     ([c], [c])
                 });

@@ -194,7 +194,7 @@ impl<const D: usize> LiquidConfig<D> {
     /// The memory of the neighbour storage for `n_fluid` fluid particles,
     /// each with the neighbours of a particle inside a full lattice
     /// support (an upper bound, for the memory guard): `dfsph`'s rows
-    /// ([`Pairs::ROW_BYTES`] a pair; each fluid pair stored once, each
+    /// ([`Pairs::row_bytes`] a pair; each fluid pair stored once, each
     /// fluid-wall pair once: at most a full support per fluid particle,
     /// all of it walls at worst) and the walls' transposed rows
     /// ([`Pairs::WALL_ROW_BYTES`]), at most one per pair; `wcsph`'s
@@ -205,7 +205,7 @@ impl<const D: usize> LiquidConfig<D> {
         let kernel = FixedKernel::new(self.kernel, D, self.h_ratio * self.dx);
         let full = lattice::lattice_neighbours::<D>(&kernel, self.dx) as u64 - 1;
         if matches!(self.pressure, Pressure::Dfsph(_)) {
-            n_fluid as u64 * full * (Pairs::ROW_BYTES + Pairs::WALL_ROW_BYTES)
+            n_fluid as u64 * full * (Pairs::row_bytes(D) + Pairs::WALL_ROW_BYTES)
         } else {
             n_fluid as u64 * full * size_of::<u32>() as u64 * 116 / 100 * 2
         }
