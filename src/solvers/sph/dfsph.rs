@@ -1058,8 +1058,10 @@ impl<const D: usize> Geometry<'_, D> {
     /// subtractions.
     #[inline(always)]
     fn offset(&self, xs: &[&[f64]; D], xi: &[f64; D], j: usize, periodic: bool) -> [f64; D] {
+        // Unchecked loads: no panic path, so a sweep whose terms do not
+        // read the offset drops it, branch and loads.
         if periodic {
-            self.cells.delta(xi, &std::array::from_fn(|a| xs[a][j]))
+            self.cells.delta(xi, &std::array::from_fn(|a| at(xs[a], j)))
         } else {
             std::array::from_fn(|a| xi[a] - at(xs[a], j))
         }
@@ -1080,14 +1082,14 @@ impl<const D: usize> Geometry<'_, D> {
         });
     }
 
-    /// Calls `f(b, row)` in parallel for every active wall `b`, `row` its
-    /// fluid neighbours' indices and kernel values.
+    /// Calls `f(k, b, row)` in parallel for every active wall `b` (the
+    /// `k`-th), `row` its fluid neighbours' indices and kernel values.
     #[inline]
-    fn for_active_walls(&self, f: impl Fn(usize, &[u32], &[f32]) + Sync + Send) {
+    fn for_active_walls(&self, f: impl Fn(usize, usize, &[u32], &[f32]) + Sync + Send) {
         let p = self.pairs;
         p.active.par_iter().enumerate().for_each(|(k, &b)| {
             let (lo, hi) = (p.wall_start[k] as usize, p.wall_start[k + 1] as usize);
-            f(b as usize, &p.wall_j[lo..hi], &p.wall_w[lo..hi]);
+            f(k, b as usize, &p.wall_j[lo..hi], &p.wall_w[lo..hi]);
         });
     }
 }
@@ -1246,6 +1248,8 @@ pub struct Buffers<const D: usize> {
     partial: Vec<f64>,
     /// Scratch of the half sweeps.
     pub scatter: Scatter,
+    /// The current solve's [`wall_weights`], per active wall.
+    wall_weights: Vec<[f64; 2]>,
 }
 
 /// What the solves report.
@@ -1286,6 +1290,7 @@ impl<const D: usize> Buffers<D> {
             dry: Vec::new(),
             partial: Vec::new(),
             scatter: Scatter::default(),
+            wall_weights: Vec::new(),
         }
     }
 
@@ -1398,24 +1403,31 @@ pub fn densities_and_factors<const D: usize>(
 const DENSITY_SUMS: usize = 6;
 
 /// Adami's wall pressure in `k` units from the fluid's total `k`:
-/// `k_b = sum_f (k_f + g . (x_b - x_f)) W_bf / sum_f W_bf` (without the
-/// `g` term when `hydrostatic` is false; clamped at 0 with a free
-/// surface), for the active walls. Keeps the value in `applied` (`reset`:
+/// `k_b = sum_f (k_f + g . (x_b - x_f)) W_bf / sum_f W_bf` (the `g` term
+/// in the density solve only; clamped at 0 with a free surface), for the
+/// active walls. Keeps the value in `applied` (`reset`:
 /// the start of a solve, nothing applied yet) and writes the change since
 /// the last call, over `rho0`, into `kr`, so that the velocity updates
-/// stay exact increments. One parallel sweep over the active walls' rows,
-/// about 8 flops per pair.
+/// stay exact increments. The weights and the `g` term are the solve's
+/// ([`wall_weights`]). One parallel sweep over the active walls' rows, 2
+/// flops per pair.
 fn wall_kappa<const D: usize>(
     g: &Geometry<D>,
     ph: &Physics<D>,
-    k: &[f64],
-    (hydrostatic, reset): (bool, bool),
+    (k, weights): (&[f64], &[[f64; 2]]),
+    reset: bool,
     applied: &mut [f64],
     kr: &mut [f64],
 ) {
     let (ap, out) = (DisjointWrites::new(applied), DisjointWrites::new(kr));
-    g.for_active_walls(|b, row, ws| {
-        let mut kb = extrapolated_k(g, ph, (b, row, ws), |j| k[j], hydrostatic);
+    g.for_active_walls(|n, b, row, ws| {
+        let sk: f64 = row
+            .iter()
+            .zip(ws)
+            .map(|(&j, &w)| w as f64 * at(k, j as usize))
+            .sum();
+        let [inv_sw, hydro] = weights[n];
+        let mut kb = sk * inv_sw + hydro;
         if ph.free_surface {
             kb = kb.max(0.0);
         }
@@ -1426,6 +1438,41 @@ fn wall_kappa<const D: usize>(
             ap.write(b, kb);
             out.write(b, (kb - before) / ph.rho0);
         }
+    });
+}
+
+/// The parts of Adami's extrapolation ([`extrapolated_k`]) that stay the
+/// same through a solve, per active wall `b` (in [`Pairs`]' order): `1 /
+/// sum_f W_bf` (0 without neighbours) and, where `hydrostatic`, `sum_f g
+/// . (x_b - x_f) W_bf / sum_f W_bf` (else 0). One parallel sweep over the
+/// active walls' rows, about 8 flops per pair, once per solve instead of
+/// once per iteration.
+fn wall_weights<const D: usize>(
+    g: &Geometry<D>,
+    ph: &Physics<D>,
+    hydrostatic: bool,
+    out: &mut Vec<[f64; 2]>,
+) {
+    out.resize(g.pairs.active.len(), [0.0; 2]);
+    let o = DisjointWrites::new(&mut out[..]);
+    g.for_active_walls(|n, b, row, ws| {
+        let xb = g.point(b);
+        let (mut sw, mut sg) = (0.0, 0.0);
+        for (&j, &w) in row.iter().zip(ws) {
+            let w = w as f64;
+            sw += w;
+            if hydrostatic {
+                let dx = g.cells.delta(&xb, &g.point(j as usize));
+                sg += w * (0..D).map(|a| ph.g[a] * dx[a]).sum::<f64>();
+            }
+        }
+        let v = if sw > 0.0 {
+            [1.0 / sw, sg / sw]
+        } else {
+            [0.0; 2]
+        };
+        // SAFETY: entry `n` is written by this task only.
+        unsafe { o.write(n, v) };
     });
 }
 
@@ -1657,8 +1704,7 @@ fn apply_and_measure<const D: usize>(
     b: &mut Buffers<D>,
     vel: &mut [Vec<f64>; D],
 ) -> f64 {
-    let hydrostatic = target == Target::Density;
-    wall_kappa(g, ph, k, (hydrostatic, reset), &mut b.kw, &mut b.kr);
+    wall_kappa(g, ph, (k, &b.wall_weights), reset, &mut b.kw, &mut b.kr);
     let sc = &mut b.scatter;
     apply_pressure(g, ph, &b.kr, dt, (vel, &mut b.vel_next), sc);
     residual(
@@ -1825,6 +1871,7 @@ fn solve<const D: usize>(
     }
     // The walls are at rest ([`residual`] leaves their pairs out of the density rate).
     debug_assert!(vel.iter().all(|v| v[nf..].iter().all(|&x| x == 0.0)));
+    wall_weights(g, ph, target == Target::Density, &mut b.wall_weights);
     let mut k = std::mem::take(target.kappa(b));
     let err = warm_start(g, ph, rho, dt, target, &mut k, b, vel);
     let out = iterate(g, ph, rho, dt, target, stop, err, set, &mut k, b, vel);
@@ -1850,7 +1897,7 @@ fn solve<const D: usize>(
 pub fn dry_walls<const D: usize>(g: &Geometry<D>, ph: &Physics<D>, near: f64, b: &mut Buffers<D>) {
     b.dry.par_iter_mut().for_each(|d| *d = false);
     let (k, out) = (&b.kappa, DisjointWrites::new(&mut b.dry));
-    g.for_active_walls(|w, row, ws| {
+    g.for_active_walls(|_, w, row, ws| {
         if extrapolated_k(g, ph, (w, row, ws), |j| k[j].max(0.0), true) >= 0.0 {
             return;
         }
@@ -1871,7 +1918,7 @@ pub fn dry_walls<const D: usize>(g: &Geometry<D>, ph: &Physics<D>, near: f64, b:
 /// sweep over the active walls' rows.
 pub fn wall_velocity<const D: usize>(g: &Geometry<D>, vel: &[Vec<f64>; D], vw: &mut [Vec<f64>; D]) {
     let out: [DisjointWrites<f64>; D] = vw.each_mut().map(|v| DisjointWrites::new(v));
-    g.for_active_walls(|b, row, ws| {
+    g.for_active_walls(|_, b, row, ws| {
         let mut sw = 0.0;
         let mut sv = [0.0; D];
         for (&j, &w) in row.iter().zip(ws) {
@@ -2361,6 +2408,77 @@ mod tests {
         }
     }
 
+    /// Water without viscosity under gravity, `nf` fluid particles of
+    /// mass 0.2.
+    fn inviscid_water(nf: usize, free_surface: bool) -> Physics<3> {
+        Physics {
+            m: 0.2,
+            rho0: 1000.0,
+            nu: 0.0,
+            alpha: 0.0,
+            c_av: 60.0,
+            g: [0.0, -9.81, 0.0],
+            free_surface,
+            surface: SurfaceDensity::default(),
+            residual: Residual::default(),
+            min_neighbours: 1,
+            n_fluid: nf,
+        }
+    }
+
+    /// [`wall_kappa`] on the solve's [`wall_weights`] against the direct
+    /// extrapolation ([`extrapolated_k`]), with and without the
+    /// hydrostatic term and the clamp, and its increments into `kr` on a
+    /// second call: random particles in a box of walls.
+    #[test]
+    fn wall_pressure_from_the_solve_weights_matches_adami() {
+        let (nf, nw) = (600, 300);
+        let kernel = FixedKernel::new(KernelKind::WendlandC2, 3, 0.06);
+        let mut rng = SplitMix64::new(7);
+        let (pos, fluid, pairs) = random_pairs((nf, nw), kernel, [false; 3], false, &mut rng);
+        let g = Geometry::new(&pos, &pairs, &fluid, kernel);
+        let k: Vec<f64> = (0..nf + nw).map(|_| rng.uniform(-2.0, 5.0)).collect();
+        let k2: Vec<f64> = k.iter().map(|x| x + rng.uniform(-1.0, 1.0)).collect();
+        assert!(pairs.n_active_walls() > 50);
+        for (hydrostatic, free_surface) in [(true, false), (false, false), (true, true)] {
+            let ph = inviscid_water(nf, free_surface);
+            let mut weights = Vec::new();
+            wall_weights(&g, &ph, hydrostatic, &mut weights);
+            let (mut applied, mut kr) = (vec![0.0; nf + nw], vec![0.0; nf + nw]);
+            wall_kappa(&g, &ph, (&k, &weights), true, &mut applied, &mut kr);
+            let first = applied.clone();
+            wall_kappa(&g, &ph, (&k2, &weights), false, &mut applied, &mut kr);
+            for (n, &b) in pairs.active.iter().enumerate() {
+                let b = b as usize;
+                let (lo, hi) = (
+                    pairs.wall_start[n] as usize,
+                    pairs.wall_start[n + 1] as usize,
+                );
+                let row = (b, &pairs.wall_j[lo..hi], &pairs.wall_w[lo..hi]);
+                let clamp = |x: f64| if free_surface { x.max(0.0) } else { x };
+                let want = clamp(extrapolated_k(&g, &ph, row, |j| k[j], hydrostatic));
+                let want2 = clamp(extrapolated_k(&g, &ph, row, |j| k2[j], hydrostatic));
+                let tol = 1e-12 * (1.0 + want.abs() + want2.abs());
+                assert!(
+                    (first[b] - want).abs() <= tol,
+                    "wall {b}: {} against {want}",
+                    first[b]
+                );
+                assert!(
+                    (applied[b] - want2).abs() <= tol,
+                    "wall {b}: {} against {want2}",
+                    applied[b]
+                );
+                let inc = (want2 - want) / ph.rho0;
+                assert!(
+                    (kr[b] - inc).abs() <= tol / ph.rho0,
+                    "wall {b}: increment {}",
+                    kr[b]
+                );
+            }
+        }
+    }
+
     /// [`non_pressure`] without viscosity is the body force alone, without
     /// a sweep, what the sweep gives as the viscosity vanishes (here `nu`
     /// the smallest normal float: terms below 1e-290): on
@@ -2380,20 +2498,8 @@ mod tests {
         let vw: [Vec<f64>; 3] = std::array::from_fn(|_| vec![0.0; nf + nw]);
         let rho = vec![1000.0; nf + nw];
         let inv_rho = vec![1e-3; nf + nw];
-        let gravity = [0.0, -9.81, 0.0];
-        let mut ph = Physics::<3> {
-            m: 0.2,
-            rho0: 1000.0,
-            nu: 0.0,
-            alpha: 0.0,
-            c_av: 60.0,
-            g: gravity,
-            free_surface: true,
-            surface: SurfaceDensity::default(),
-            residual: Residual::default(),
-            min_neighbours: 1,
-            n_fluid: nf,
-        };
+        let mut ph = inviscid_water(nf, true);
+        let gravity = ph.g;
         assert!(!ph.viscous());
         let mut fast = vec![[1.0; 3]; nf];
         let mut sc = Scatter::default();
