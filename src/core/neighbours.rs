@@ -26,7 +26,7 @@
 //! (reach 1) or 3.7 (reach 2) distance evaluations per pair in 3D, and a
 //! copy. Nothing is allocated once the arrays have reached their size.
 
-use crate::core::parallel::DisjointWrites;
+use crate::core::parallel::{DisjointWrites, LIGHT_PASS_MIN_LEN};
 use rayon::prelude::*;
 
 /// Chunks of the counting sort: fixed, so that the order is deterministic
@@ -182,12 +182,9 @@ impl<const D: usize> CellList<D> {
             if self.periodic[a] {
                 x = x.rem_euclid(self.len[a]);
             }
-            let k = (x / self.cell[a]).floor();
-            c[a] = if k.is_nan() || k < 0.0 {
-                0
-            } else {
-                (k as usize).min(self.n[a] - 1)
-            };
+            // The saturating cast is the floor at and above 0, and 0
+            // below it and for NaN (no call to `floor`).
+            c[a] = ((x / self.cell[a]) as usize).min(self.n[a] - 1);
         }
         c
     }
@@ -231,23 +228,30 @@ impl<const D: usize> CellList<D> {
         {
             let mut cell_of = std::mem::take(&mut self.cell_of);
             let me = &*self;
-            cell_of.par_iter_mut().enumerate().for_each(|(i, c)| {
-                let p: [f64; D] = std::array::from_fn(|a| pos[a][i]);
-                let l = me.linear(&me.coords(&p)) as u32;
-                *c = match fixed {
-                    Some(f) => 2 * l + (f[i] != 0) as u32,
-                    None => l,
-                };
-            });
+            cell_of
+                .par_iter_mut()
+                .enumerate()
+                .with_min_len(LIGHT_PASS_MIN_LEN / 4)
+                .for_each(|(i, c)| {
+                    let p: [f64; D] = std::array::from_fn(|a| pos[a][i]);
+                    let l = me.linear(&me.coords(&p)) as u32;
+                    *c = match fixed {
+                        Some(f) => 2 * l + (f[i] != 0) as u32,
+                        None => l,
+                    };
+                });
             self.cell_of = cell_of;
         }
         let chunk = np.div_ceil(CHUNKS).max(1);
         self.counts.clear();
         self.counts.resize(CHUNKS * nc, 0);
         let cell_of = &self.cell_of;
+        // Few particles: the chunks on the calling thread (the same order).
+        let min_len = if np < LIGHT_PASS_MIN_LEN { CHUNKS } else { 1 };
         self.counts
             .par_chunks_mut(nc)
             .enumerate()
+            .with_min_len(min_len)
             .for_each(|(k, counts)| {
                 let lo = (k * chunk).min(np);
                 let hi = ((k + 1) * chunk).min(np);
@@ -272,6 +276,7 @@ impl<const D: usize> CellList<D> {
         self.counts
             .par_chunks_mut(nc)
             .enumerate()
+            .with_min_len(min_len)
             .for_each(|(k, offsets)| {
                 let lo = (k * chunk).min(np);
                 let hi = ((k + 1) * chunk).min(np);
@@ -298,11 +303,13 @@ impl<const D: usize> CellList<D> {
         self.scratch_cells
             .par_iter_mut()
             .zip(order.par_iter())
+            .with_min_len(LIGHT_PASS_MIN_LEN)
             .for_each(|(s, &o)| *s = cell_of[o as usize]);
         std::mem::swap(&mut self.cell_of, &mut self.scratch_cells);
         self.order
             .par_iter_mut()
             .enumerate()
+            .with_min_len(LIGHT_PASS_MIN_LEN)
             .for_each(|(k, o)| *o = k as u32);
         self.identity = true;
     }
@@ -400,6 +407,7 @@ impl<const D: usize> CellList<D> {
         scratch
             .par_iter_mut()
             .zip(self.order.par_iter())
+            .with_min_len(LIGHT_PASS_MIN_LEN)
             .for_each(|(s, &o)| *s = field[o as usize]);
         std::mem::swap(field, scratch);
     }
@@ -417,10 +425,12 @@ impl<const D: usize> CellList<D> {
         scratch
             .par_iter_mut()
             .zip(self.order.par_iter())
+            .with_min_len(LIGHT_PASS_MIN_LEN)
             .for_each(|(s, &o)| *s = field[o as usize]);
         field[..n]
             .par_chunks_mut(4096)
             .zip(scratch.par_chunks(4096))
+            .with_min_len(LIGHT_PASS_MIN_LEN / 4096)
             .for_each(|(f, s)| f.copy_from_slice(s));
     }
 

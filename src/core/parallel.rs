@@ -6,6 +6,15 @@
 //! mutable slices recursively with `rayon::join`, so it needs no heap
 //! allocation per call and works for any `F`.
 
+/// The least number of entries per task of a light parallel pass (a copy,
+/// a gather or a few flops per entry): shorter passes run on the calling
+/// thread. Handing a task to another thread of the pool costs about what
+/// copying this many doubles does, more where the thread has to be woken:
+/// on the 3D dam break at 1e4 fluid particles the cell sort's permutation
+/// of ten fields took 0.24-0.34 ms per step on 2 threads against 0.07 ms
+/// on one.
+pub const LIGHT_PASS_MIN_LEN: usize = 1 << 15;
+
 /// A slice that parallel tasks share to write entries no two of them
 /// touch (a scatter to distinct indices: cells of a counting sort, the
 /// active walls of a sweep). It holds the slice's mutable borrow, so the

@@ -121,7 +121,7 @@ use rayon::prelude::*;
 
 use crate::core::isa::{run_with, unfused_isa, Isa, IsaKernel};
 use crate::core::neighbours::CellList;
-use crate::core::parallel::DisjointWrites;
+use crate::core::parallel::{DisjointWrites, LIGHT_PASS_MIN_LEN};
 use crate::core::sph_kernels::FixedKernel;
 
 use super::lattice::{digits, for_lattice_neighbours};
@@ -605,10 +605,17 @@ impl Pairs {
             }
         }
         let rows = (&self.chunks[..], nf, chunk);
+        // Few rows: the chunks on the calling thread (the same order).
+        let min_len = if nf < LIGHT_PASS_MIN_LEN {
+            WALL_CHUNKS
+        } else {
+            1
+        };
         if nw > 0 {
             self.counts
                 .par_chunks_mut(nw)
                 .enumerate()
+                .with_min_len(min_len)
                 .for_each(|(c, counts)| for_rows(rows, c, |_, _, b| counts[b] += 1));
         }
         // Prefix in (wall, chunk) order: counts become offsets.
@@ -638,6 +645,7 @@ impl Pairs {
             self.counts
                 .par_chunks_mut(nw)
                 .enumerate()
+                .with_min_len(min_len)
                 .for_each(|(c, offsets)| {
                     for_rows(rows, c, |i, w, b| {
                         // SAFETY: each (chunk, wall) owns the disjoint
@@ -1394,6 +1402,7 @@ pub fn densities_and_factors<const D: usize>(
     b.inv_rho[..nf]
         .par_iter_mut()
         .zip(rho[..nf].par_iter())
+        .with_min_len(LIGHT_PASS_MIN_LEN)
         .for_each(|(q, r)| *q = 1.0 / r);
     b.inv_rho[nf..].fill(1.0 / ph.rho0);
 }
@@ -1968,7 +1977,10 @@ pub fn non_pressure<const D: usize>(
     let c_visc = ph.m * ph.nu;
     if !ph.viscous() {
         // Inviscid: gravity alone, no sweep (O(fluid)).
-        acc[..nf].par_iter_mut().for_each(|a| *a = ph.g);
+        acc[..nf]
+            .par_iter_mut()
+            .with_min_len(LIGHT_PASS_MIN_LEN)
+            .for_each(|a| *a = ph.g);
         return ph.g.iter().map(|x| x * x).sum::<f64>().sqrt();
     }
     let vs: [&[f64]; D] = std::array::from_fn(|k| &vel[k][..]);

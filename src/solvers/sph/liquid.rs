@@ -35,6 +35,7 @@ use super::wcsph::{hydrostatic_density, rates, shifting, Physics, State};
 use super::{check_time_section, percentile_abs};
 use crate::core::integrators::Integrator;
 use crate::core::neighbours::{CellList, NeighbourList};
+use crate::core::parallel::LIGHT_PASS_MIN_LEN;
 use crate::core::sph_kernels::{FixedKernel, KernelKind};
 use crate::scene::{Bound, Errors, Scene, SceneError, TableReader};
 use crate::solvers::{select_fields, Configured, Diagnostics, Estimate, Failure, Frame, Solver};
@@ -826,6 +827,7 @@ impl<const D: usize> Liquid<D> {
         self.p
             .par_iter_mut()
             .enumerate()
+            .with_min_len(LIGHT_PASS_MIN_LEN)
             .for_each(|(i, p)| *p = rho[i] * (k[i] + kv[i]));
     }
 
@@ -839,6 +841,7 @@ impl<const D: usize> Liquid<D> {
             self.vel[ax][..nf]
                 .par_iter_mut()
                 .enumerate()
+                .with_min_len(LIGHT_PASS_MIN_LEN)
                 .for_each(|(i, v)| *v += dt * acc[i][ax]);
         }
         let t1 = std::time::Instant::now();
@@ -860,6 +863,7 @@ impl<const D: usize> Liquid<D> {
             self.pos[ax][..nf]
                 .par_iter_mut()
                 .enumerate()
+                .with_min_len(LIGHT_PASS_MIN_LEN)
                 .for_each(|(i, x)| *x += dt * v[i]);
         }
         self.t += dt;
