@@ -814,6 +814,11 @@ impl<const D: usize> IsaKernel for BuildRows<'_, D> {
             // are kept (a branch per kept pair, none per
             // candidate).
             let mut k = 0;
+            // Plain slices, so the loop keeps their pointers in registers.
+            let (kj, kr, cj) = (&mut kept_j[..n], &mut kept_r[..n], &cand_j[..n]);
+            let mut kd = kept_d.iter_mut().map(|d| &mut d[..]);
+            let kd: [&mut [f64]; D] = std::array::from_fn(|_| kd.next().unwrap());
+            let cx: [&[f64]; D] = std::array::from_fn(|a| &cand_x[a][..n]);
             for (c, rs) in r2[first..n].chunks_mut(64).enumerate() {
                 let base = first + 64 * c;
                 let mut mask = 0u64;
@@ -836,13 +841,20 @@ impl<const D: usize> IsaKernel for BuildRows<'_, D> {
                     }
                 }
                 for t in set_bits(mask) {
-                    let j = cand_j[base + t];
+                    let j = cj[base + t];
                     if j as usize != i {
-                        kept_j[k] = j;
-                        kept_r[k] = rs[t];
-                        if fast {
-                            for a in 0..D {
-                                kept_d[a][k] = p[a] - cand_x[a][base + t];
+                        debug_assert!(k < n && kd.iter().all(|d| d.len() >= n));
+                        // SAFETY: `k` counts the kept candidates, at most
+                        // the row's `n` candidates, and every `kept_*`
+                        // holds at least `n` entries (sized with the
+                        // candidates).
+                        unsafe {
+                            *kj.get_unchecked_mut(k) = j;
+                            *kr.get_unchecked_mut(k) = rs[t];
+                            if fast {
+                                for a in 0..D {
+                                    *kd[a].get_unchecked_mut(k) = p[a] - cx[a][base + t];
+                                }
                             }
                         }
                         k += 1;
