@@ -26,7 +26,7 @@
 //! (reach 1) or 3.7 (reach 2) distance evaluations per pair in 3D, and a
 //! copy. Nothing is allocated once the arrays have reached their size.
 
-use crate::core::parallel::{DisjointWrites, LIGHT_PASS_MIN_LEN};
+use crate::core::parallel::{light_chunks_min_len, DisjointWrites, LIGHT_PASS_MIN_LEN};
 use rayon::prelude::*;
 
 /// Chunks of the counting sort: fixed, so that the order is deterministic
@@ -246,8 +246,7 @@ impl<const D: usize> CellList<D> {
         self.counts.clear();
         self.counts.resize(CHUNKS * nc, 0);
         let cell_of = &self.cell_of;
-        // Few particles: the chunks on the calling thread (the same order).
-        let min_len = if np < LIGHT_PASS_MIN_LEN { CHUNKS } else { 1 };
+        let min_len = light_chunks_min_len(np, CHUNKS);
         self.counts
             .par_chunks_mut(nc)
             .enumerate()

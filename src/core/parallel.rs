@@ -15,6 +15,18 @@
 /// on one.
 pub const LIGHT_PASS_MIN_LEN: usize = 1 << 15;
 
+/// `with_min_len` of a light pass over a fixed number `chunks` of chunks
+/// (fixed for a deterministic order) covering `entries` entries: all of
+/// them on the calling thread below [`LIGHT_PASS_MIN_LEN`] entries (the
+/// same order), one per task otherwise.
+pub fn light_chunks_min_len(entries: usize, chunks: usize) -> usize {
+    if entries < LIGHT_PASS_MIN_LEN {
+        chunks
+    } else {
+        1
+    }
+}
+
 /// A slice that parallel tasks share to write entries no two of them
 /// touch (a scatter to distinct indices: cells of a counting sort, the
 /// active walls of a sweep). It holds the slice's mutable borrow, so the

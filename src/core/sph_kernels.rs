@@ -14,7 +14,7 @@
 //! Cost: a kernel value or derivative is a handful of flops (no
 //! transcendental functions, no division beyond the cached `1/h`), and no
 //! branch: the piecewise shapes are sums of truncated powers, so loops over
-//! pairs vectorise ([`FixedKernel::w_and_grad_squared`]).
+//! pairs vectorise ([`FixedKernel::w_and_gradient`]).
 
 /// The dimensionless shape `f(q)` of a kernel, `q = r / h`.
 pub trait KernelShape: Copy + Send + Sync + 'static {
@@ -388,31 +388,11 @@ impl FixedKernel {
     }
 
     /// [`FixedKernel::w_and_grad`] of every squared distance in `r2` (each
-    /// inside the support), rounded to single precision into `w` and `f`
-    /// (as long as `r2`): one loop per shape, monomorphised, without a
-    /// branch (it vectorises). About 15 flops, a square root and a
-    /// division per entry.
-    #[inline]
-    pub fn w_and_grad_squared(&self, r2: &[f64], w: &mut [f32], f: &mut [f32]) {
-        fn each<S: KernelShape>(k: &FixedKernel, r2: &[f64], w: &mut [f32], f: &mut [f32]) {
-            let (inv_h, dim, eps) = (k.inv_h, k.dim, 1e-12 * k.h);
-            let (norm, norm_g) = (k.norm, k.norm * k.inv_h);
-            for ((&r2, w), f) in r2.iter().zip(w.iter_mut()).zip(f.iter_mut()) {
-                let r = r2.sqrt();
-                let q = r * inv_h;
-                let inv_r = if r > eps { 1.0 / r } else { 0.0 };
-                *w = (norm * S::f(q, dim)) as f32;
-                *f = (norm_g * S::df(q, dim) * inv_r) as f32;
-            }
-        }
-        debug_assert!(w.len() == r2.len() && f.len() == r2.len());
-        with_shape!(self.kind, S => each::<S>(self, r2, w, f))
-    }
-
-    /// [`FixedKernel::w_and_grad_squared`] and the gradients `grad W = F
-    /// d` of the offsets `d` (per axis, as long as `r2`), rounded once to
-    /// single precision into `g`: one loop per shape, without a branch.
-    /// About 18 flops, a square root and a division per entry.
+    /// inside the support), rounded to single precision into `w` and `f`,
+    /// and the gradients `grad W = F d` of the offsets `d` (per axis), rounded
+    /// once to single precision into `g` (all as long as `r2`): one loop
+    /// per shape, monomorphised, without a branch (it vectorises). About 18
+    /// flops, a square root and a division per entry.
     #[inline(always)]
     pub fn w_and_gradient<const D: usize>(
         &self,
@@ -663,8 +643,22 @@ mod tests {
                     .filter(|&r| r < k.radius())
                     .map(|r| r * r)
                     .collect();
+                // Offsets along each axis, of length `r`, for the gradients.
+                let d: Vec<[f64; 3]> = r2
+                    .iter()
+                    .enumerate()
+                    .map(|(t, r2)| {
+                        let (c, s) = (t as f64 * 0.7).sin_cos();
+                        let r = r2.sqrt();
+                        [r * c * 0.6, r * s * 0.6, r * 0.8]
+                    })
+                    .collect();
+                let axis = |a: usize| d.iter().map(|d| d[a]).collect::<Vec<f64>>();
+                let (d0, d1, d2) = (axis(0), axis(1), axis(2));
                 let (mut w, mut f) = (vec![0.0f32; r2.len()], vec![0.0f32; r2.len()]);
-                k.w_and_grad_squared(&r2, &mut w, &mut f);
+                let mut g: [Vec<f32>; 3] = std::array::from_fn(|_| vec![0.0f32; r2.len()]);
+                let [g0, g1, g2] = &mut g;
+                k.w_and_gradient::<3>(&r2, [&d0, &d1, &d2], &mut w, &mut f, [g0, g1, g2]);
                 for (t, &r2) in r2.iter().enumerate() {
                     let (ew, ef) = k.w_and_grad(r2.sqrt());
                     let ulp = |x: f64| 2.0 * f64::from(f32::EPSILON) * x.abs() + 1e-30;
@@ -677,25 +671,7 @@ mod tests {
                         f[t]
                     );
                 }
-                // With the gradients of offsets along each axis: the same
-                // `W` and `F` bit for bit, and `F d` rounded once.
-                let d: Vec<[f64; 3]> = r2
-                    .iter()
-                    .enumerate()
-                    .map(|(t, r2)| {
-                        let (c, s) = (t as f64 * 0.7).sin_cos();
-                        let r = r2.sqrt();
-                        [r * c * 0.6, r * s * 0.6, r * 0.8]
-                    })
-                    .collect();
-                let axis = |a: usize| d.iter().map(|d| d[a]).collect::<Vec<f64>>();
-                let (d0, d1, d2) = (axis(0), axis(1), axis(2));
-                let (mut w2, mut f2) = (vec![0.0f32; r2.len()], vec![0.0f32; r2.len()]);
-                let mut g: [Vec<f32>; 3] = std::array::from_fn(|_| vec![0.0f32; r2.len()]);
-                let [g0, g1, g2] = &mut g;
-                k.w_and_gradient::<3>(&r2, [&d0, &d1, &d2], &mut w2, &mut f2, [g0, g1, g2]);
-                assert_eq!(w, w2, "{} {dim}D: W", kind.name());
-                assert_eq!(f, f2, "{} {dim}D: F", kind.name());
+                // The gradients: `F d`, rounded once.
                 for (t, &r2) in r2.iter().enumerate() {
                     let ef = k.w_and_grad(r2.sqrt()).1;
                     for a in 0..3 {

@@ -121,7 +121,7 @@ use rayon::prelude::*;
 
 use crate::core::isa::{run_with, unfused_isa, Isa, IsaKernel};
 use crate::core::neighbours::CellList;
-use crate::core::parallel::{DisjointWrites, LIGHT_PASS_MIN_LEN};
+use crate::core::parallel::{light_chunks_min_len, DisjointWrites, LIGHT_PASS_MIN_LEN};
 use crate::core::sph_kernels::FixedKernel;
 
 use super::lattice::{digits, for_lattice_neighbours};
@@ -605,12 +605,7 @@ impl Pairs {
             }
         }
         let rows = (&self.chunks[..], nf, chunk);
-        // Few rows: the chunks on the calling thread (the same order).
-        let min_len = if nf < LIGHT_PASS_MIN_LEN {
-            WALL_CHUNKS
-        } else {
-            1
-        };
+        let min_len = light_chunks_min_len(nf, WALL_CHUNKS);
         if nw > 0 {
             self.counts
                 .par_chunks_mut(nw)
